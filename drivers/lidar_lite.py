@@ -1,0 +1,377 @@
+"""Garmin LIDAR-Lite v3 laser rangefinder over I2C.
+
+Wiring (Garmin's Raspberry Pi README): blue SDA to pin 3 (GPIO2), green SCL to pin 5
+(GPIO3), red 5 V to pin 4, black GND to pin 6. Put a 680 µF capacitor across 5 V and GND
+at the sensor: it draws up to about 500 mA while it initialises, and a sagging supply shows
+up as registers that read 0 and as errno 121.
+
+Units: distances in metres (the sensor reports whole centimetres, 16 bits big-endian),
+signal strength as the raw 0..255 register value. Range about 40 m at a 70 % reflective
+target; accuracy about ±2.5 cm below 5 m, ±10 cm beyond.
+
+Protocol, as Garmin documents it for the v3 (hardware.md §1.6-1.7):
+
+* A register write is one transaction: START, address+W, register, value, STOP
+  (``write_byte_data``).
+* A register read is two transactions with a STOP between them: a pointer write
+  (``write_byte``), then a separate plain read (``read_byte``, or a single-message
+  ``i2c_rdwr`` for two bytes). The v3 does not support a repeated start, and a
+  Raspberry Pi's combined SMBus reads (``read_byte_data``, ``read_i2c_block_data``)
+  send one, so they read zeros. This driver never uses them.
+* A measurement: write 0x04 (with receiver bias correction) or 0x03 (without) to
+  ACQ_COMMAND, poll STATUS until the busy bit clears (bounded in time), then read two
+  bytes from 0x8f (0x0f with the auto-increment bit). Garmin recommends bias correction
+  at the start of every 100 measurements: this driver uses it on measurements
+  1, 101, 201, ...
+
+Transient bus errors (errno 121, 5, 110) are retried a bounded number of times with
+exponential backoff. A measurement whose retries run out comes back as a reading with no
+distance and the reason, never as an exception, and is counted; a busy bit that never
+clears raises :class:`~drivers.errors.SensorTimeout`, because it means the sensor is
+wedged, not that one reading was unlucky.
+
+Datasheet and libraries: Garmin LIDAR-Lite v3 Operation Manual; garmin/LIDARLite_Arduino_Library
+``src/LIDARLite.cpp`` and ``doc/LLv3-I2C-Guidelines.pdf``; garmin/LIDARLite_RaspberryPi_Library.
+"""
+
+from __future__ import annotations
+
+import errno as errno_codes
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+from smbus2 import i2c_msg
+
+from drivers.bus import I2CBus
+from drivers.errors import RETRYABLE_ERRNOS, BusError, SensorNotFound, SensorTimeout
+
+DEFAULT_ADDRESS = 0x62
+
+# Register map (v3). Bit 7 of a register address asks for auto-increment.
+ACQ_COMMAND = 0x00
+STATUS = 0x01
+SIG_COUNT_VAL = 0x02
+ACQ_CONFIG_REG = 0x04
+SIGNAL_STRENGTH = 0x0E
+FULL_DELAY_HIGH = 0x0F
+REF_COUNT_VAL = 0x12
+UNIT_ID_HIGH = 0x16
+THRESHOLD_BYPASS = 0x1C
+AUTO_INCREMENT = 0x80
+
+# ACQ_COMMAND values.
+CMD_RESET = 0x00
+CMD_MEASURE_NO_BIAS = 0x03
+CMD_MEASURE_BIAS = 0x04
+
+# STATUS bits.
+STATUS_BUSY = 0x01
+STATUS_REFERENCE_OVERFLOW = 0x02
+STATUS_SIGNAL_OVERFLOW = 0x04
+STATUS_INVALID_SIGNAL = 0x08
+STATUS_SECONDARY_RETURN = 0x10
+STATUS_HEALTHY = 0x20
+STATUS_PROCESS_ERROR = 0x40
+
+#: How long the v3 needs after a reset before it answers again (LIDARLite.cpp ``reset()``).
+RESET_SETTLE_S = 0.022
+
+_T = TypeVar("_T")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """One of Garmin's named acquisition configurations (``LIDARLite::configure``)."""
+
+    sig_count_val: int
+    acq_config: int
+    threshold_bypass: int
+    ref_count_val: int
+
+
+#: Garmin's presets by name: register values from the Arduino library's ``configure()``,
+#: REF_COUNT_VAL and the seventh preset from the Raspberry Pi library.
+PRESETS: dict[str, Preset] = {
+    "default": Preset(0x80, 0x08, 0x00, 0x05),
+    "short_range_high_speed": Preset(0x1D, 0x08, 0x00, 0x03),
+    "default_range_higher_speed": Preset(0x80, 0x00, 0x00, 0x03),
+    "max_range": Preset(0xFF, 0x08, 0x00, 0x05),
+    "high_sensitivity": Preset(0x80, 0x08, 0x80, 0x05),
+    "low_sensitivity": Preset(0x80, 0x08, 0xB0, 0x05),
+    "short_range_highest_speed": Preset(0x04, 0x01, 0x00, 0x03),
+}
+
+
+@dataclass(frozen=True)
+class LidarReading:
+    """One measurement.
+
+    ``distance_m`` is None when the measurement is not usable; ``reason`` then says why
+    (``"invalid signal"``, ``"process error"``, ``"not healthy"``, ``"bus error errno=121"``).
+    ``status`` is the raw STATUS byte (-1 when it could not be read).
+    """
+
+    stamp_ns: int
+    distance_m: float | None
+    signal_strength: int
+    status: int
+    bias_corrected: bool
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.distance_m is not None
+
+
+class _RetriesExhausted(Exception):
+    def __init__(self, errno: int | None) -> None:
+        super().__init__(errno)
+        self.errno = errno
+
+
+class LidarLiteV3:
+    """Driver for one LIDAR-Lite v3 on an I2C bus.
+
+    :param bus: an object with smbus2's ``SMBus`` methods (``write_byte``, ``read_byte``,
+        ``write_byte_data``, ``i2c_rdwr``).
+    :param address: 7-bit I2C address, 0x62 unless re-addressed.
+    :param preset: one of :data:`PRESETS`, written by :meth:`configure`.
+    :param busy_timeout_s: longest wait for the busy bit to clear after a measure command.
+        A default-preset acquisition takes about 4 ms (270 Hz typical), max range longer.
+    :param retries: how many times a transfer is retried after errno 121/5/110.
+    :param backoff_s: first retry delay; doubles on each further retry.
+    :param bias_every: receiver bias correction once every this many measurements.
+    :param write_settle_s: pause after each register write; Garmin's library waits 1 ms
+        "for robustness".
+    :param poll_interval_s: pause between STATUS polls.
+    :param lock: the lock that serialises this bus. Share one lock between every driver on
+        the same bus: a pointer write and its read must not be split by another transfer.
+    """
+
+    def __init__(
+        self,
+        bus: I2CBus,
+        address: int = DEFAULT_ADDRESS,
+        *,
+        preset: str = "default",
+        busy_timeout_s: float = 0.1,
+        retries: int = 3,
+        backoff_s: float = 0.001,
+        bias_every: int = 100,
+        write_settle_s: float = 0.001,
+        poll_interval_s: float = 0.0002,
+        lock: threading.Lock | threading.RLock | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        if preset not in PRESETS:
+            raise ValueError(
+                f"unknown LIDAR-Lite preset {preset!r}; expected one of {sorted(PRESETS)}"
+            )
+        if not 0x03 <= address <= 0x77:
+            raise ValueError(f"I2C address {address:#04x} outside 0x03..0x77")
+        if bias_every < 1:
+            raise ValueError("bias_every must be at least 1")
+        self._bus = bus
+        self.address = address
+        self.preset = preset
+        self.busy_timeout_s = busy_timeout_s
+        self.retries = retries
+        self.backoff_s = backoff_s
+        self.bias_every = bias_every
+        self.write_settle_s = write_settle_s
+        self.poll_interval_s = poll_interval_s
+        self._lock = lock if lock is not None else threading.RLock()
+        self._clock = clock
+        self._sleep = sleep
+        self._clock_ns = clock_ns
+        #: Measurements attempted so far (the bias-correction cadence counts these).
+        self.measurements = 0
+        #: Measurements that gave no distance, in a row; reset by a good one.
+        self.consecutive_failures = 0
+        #: Bus errors seen, by errno (every one, retried or not).
+        self.bus_errors: Counter[int] = Counter()
+        #: Retries performed after a transient error.
+        self.retried = 0
+        #: Readings that came back without a distance, by reason.
+        self.failures: Counter[str] = Counter()
+
+    # ----------------------------------------------------------------- bus primitives
+
+    def _transfer(self, operation: Callable[[], _T]) -> _T:
+        """Run one bus operation, retrying transient errno with backoff."""
+        last_errno: int | None = None
+        for attempt in range(self.retries + 1):
+            try:
+                return operation()
+            except OSError as exc:
+                last_errno = exc.errno
+                self.bus_errors[exc.errno if exc.errno is not None else -1] += 1
+                if exc.errno not in RETRYABLE_ERRNOS or attempt == self.retries:
+                    raise _RetriesExhausted(exc.errno) from exc
+                self.retried += 1
+                self._sleep(self.backoff_s * (2**attempt))
+        raise _RetriesExhausted(last_errno)  # pragma: no cover - loop always returns or raises
+
+    def _write(self, register: int, value: int) -> None:
+        self._transfer(lambda: self._bus.write_byte_data(self.address, register, value))
+        if self.write_settle_s:
+            self._sleep(self.write_settle_s)
+
+    def _read_byte(self, register: int) -> int:
+        def pointer_then_read() -> int:
+            # Two transactions, STOP between: never read_byte_data (repeated start).
+            self._bus.write_byte(self.address, register)
+            return self._bus.read_byte(self.address)
+
+        return self._transfer(pointer_then_read)
+
+    def _read_two(self, register: int) -> tuple[int, int]:
+        def pointer_then_read() -> tuple[int, int]:
+            self._bus.write_byte(self.address, register | AUTO_INCREMENT)
+            msg = i2c_msg.read(self.address, 2)  # one message: START, addr+R, 2 bytes, STOP
+            self._bus.i2c_rdwr(msg)
+            data = list(msg)  # type: ignore[call-overload]  # smbus2's stub mistypes __iter__
+            return data[0], data[1]
+
+        return self._transfer(pointer_then_read)
+
+    def _bus_error(self, exc: _RetriesExhausted, doing: str) -> BusError:
+        name = errno_codes.errorcode.get(exc.errno or 0, "unknown")
+        return BusError(
+            f"LIDAR-Lite at {self.address:#04x}: {doing} failed after {self.retries + 1} attempts "
+            f"(errno {exc.errno} {name})",
+            errno=exc.errno,
+            part="lidar",
+        )
+
+    # ----------------------------------------------------------------- public API
+
+    def reset(self) -> None:
+        """Reset every register to its default and wait for the sensor to come back.
+
+        The reset write itself is usually not acknowledged (the sensor reboots mid
+        transfer; dotnet/iot sees errno 121 on every Pi), so a NACK here is expected.
+        """
+        with self._lock:
+            try:
+                self._bus.write_byte_data(self.address, ACQ_COMMAND, CMD_RESET)
+            except OSError as exc:
+                if exc.errno not in RETRYABLE_ERRNOS:
+                    raise self._bus_error(_RetriesExhausted(exc.errno), "reset") from exc
+            self._sleep(RESET_SETTLE_S)
+            self.measurements = 0
+
+    def configure(self, preset: str | None = None) -> None:
+        """Write a named preset (:data:`PRESETS`) to the acquisition registers."""
+        name = preset or self.preset
+        if name not in PRESETS:
+            raise ValueError(
+                f"unknown LIDAR-Lite preset {name!r}; expected one of {sorted(PRESETS)}"
+            )
+        values = PRESETS[name]
+        with self._lock:
+            try:
+                self._write(SIG_COUNT_VAL, values.sig_count_val)
+                self._write(ACQ_CONFIG_REG, values.acq_config)
+                self._write(THRESHOLD_BYPASS, values.threshold_bypass)
+                self._write(REF_COUNT_VAL, values.ref_count_val)
+            except _RetriesExhausted as exc:
+                raise self._bus_error(exc, f"configure {name}") from exc
+        self.preset = name
+
+    def read_status(self) -> int:
+        """The raw STATUS byte."""
+        with self._lock:
+            try:
+                return self._read_byte(STATUS)
+            except _RetriesExhausted as exc:
+                raise self._bus_error(exc, "STATUS read") from exc
+
+    def unit_id(self) -> int:
+        """The unit's 16-bit serial number; raises :class:`SensorNotFound` if nothing answers."""
+        with self._lock:
+            try:
+                high, low = self._read_two(UNIT_ID_HIGH)
+            except _RetriesExhausted as exc:
+                if exc.errno == errno_codes.EREMOTEIO:
+                    raise SensorNotFound(
+                        f"no LIDAR-Lite answers at {self.address:#04x} (errno 121)", part="lidar"
+                    ) from exc
+                raise self._bus_error(exc, "unit id read") from exc
+        return (high << 8) | low
+
+    def measure(self) -> LidarReading:
+        """Take one measurement.
+
+        Returns a :class:`LidarReading`; a reading without a distance says why. Raises
+        :class:`SensorTimeout` only if the busy bit does not clear within
+        ``busy_timeout_s``.
+        """
+        bias = self.measurements % self.bias_every == 0
+        self.measurements += 1
+        command = CMD_MEASURE_BIAS if bias else CMD_MEASURE_NO_BIAS
+        with self._lock:
+            try:
+                self._write(ACQ_COMMAND, command)
+                status = self._wait_not_busy()
+                reason = _status_problem(status)
+                if reason:
+                    return self._failed(bias, reason, status)
+                high, low = self._read_two(FULL_DELAY_HIGH)
+                strength = self._read_byte(SIGNAL_STRENGTH)
+            except _RetriesExhausted as exc:
+                return self._failed(bias, f"bus error errno={exc.errno}", -1)
+        self.consecutive_failures = 0
+        return LidarReading(
+            stamp_ns=self._clock_ns(),
+            distance_m=((high << 8) | low) / 100.0,
+            signal_strength=strength,
+            status=status,
+            bias_corrected=bias,
+        )
+
+    def _wait_not_busy(self) -> int:
+        deadline = self._clock() + self.busy_timeout_s
+        while True:
+            status = self._read_byte(STATUS)
+            if not status & STATUS_BUSY:
+                return status
+            if self._clock() >= deadline:
+                self.consecutive_failures += 1
+                self.failures["busy timeout"] += 1
+                raise SensorTimeout(
+                    f"LIDAR-Lite at {self.address:#04x} still busy after "
+                    f"{self.busy_timeout_s * 1000:.0f} ms (STATUS {status:#04x})",
+                    part="lidar",
+                )
+            if self.poll_interval_s:
+                self._sleep(self.poll_interval_s)
+
+    def _failed(self, bias: bool, reason: str, status: int) -> LidarReading:
+        self.consecutive_failures += 1
+        self.failures[reason] += 1
+        return LidarReading(
+            stamp_ns=self._clock_ns(),
+            distance_m=None,
+            signal_strength=0,
+            status=status,
+            bias_corrected=bias,
+            reason=reason,
+        )
+
+
+def _status_problem(status: int) -> str:
+    """Why a STATUS byte makes the measurement unusable, or "" if it is fine."""
+    if status & STATUS_PROCESS_ERROR:
+        return "process error"
+    if status & STATUS_INVALID_SIGNAL:
+        return "invalid signal"
+    if not status & STATUS_HEALTHY:
+        return "not healthy"
+    return ""

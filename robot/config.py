@@ -1,0 +1,484 @@
+"""Configuration: one TOML file read with tomllib into frozen dataclasses.
+
+No file is needed to start: the built-in default is the emulated robot (``[robot]
+hardware = "emulated"``). On the Pi the file is ``/etc/robotd/robotd.toml``;
+``systemd/robotd.toml`` is a complete, commented example.
+
+Every section and key is declared here with its type and its allowed range. Unknown
+sections and keys, wrong types, out-of-range values and a GPIO pin used twice are errors
+that name the file, the key and what was expected (:class:`ConfigError`), so a typo in a
+robot's config fails at start-up instead of silently running with a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from drivers.lidar_lite import PRESETS
+
+#: GPIO numbers (BCM) that exist on the 40-pin header.
+GPIO_RANGE = (0, 27)
+#: Pins taken by buses robotd uses: I2C1 SDA/SCL, and the UART when the GPS is on serial0.
+I2C1_PINS = {2: "i2c (SDA)", 3: "i2c (SCL)"}
+UART_PINS = {14: "gps (UART TXD)", 15: "gps (UART RXD)"}
+UART_PORTS = {"/dev/serial0", "/dev/ttyAMA0", "/dev/ttyS0"}
+
+FAULTS = (
+    "lidar.absent",
+    "lidar.nack",
+    "lidar.stuck_busy",
+    "lidar.unhealthy",
+    "compass.absent",
+    "compass.overflow",
+    "servos.absent",
+    "ultrasonic.front.unplugged",
+    "ultrasonic.left.unplugged",
+    "ultrasonic.right.unplugged",
+    "gps.silent",
+    "gps.garbage",
+    "camera.dead",
+)
+
+
+class ConfigError(ValueError):
+    """A configuration problem: ``file``, dotted ``key`` (may be empty) and what is wrong."""
+
+    def __init__(self, file: str, key: str, message: str) -> None:
+        self.file, self.key, self.message = file, key, message
+        where = f"{file}: {key}: " if key else f"{file}: "
+        super().__init__(where + message)
+
+
+def _spec(
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    pin: bool = False,
+    hex: bool = False,
+    unit: str = "",
+) -> dict[str, Any]:
+    return {"lo": lo, "hi": hi, "pin": pin, "hex": hex, "unit": unit}
+
+
+def _pin(default: int | None) -> Any:
+    return field(default=default, metadata=_spec(lo=GPIO_RANGE[0], hi=GPIO_RANGE[1], pin=True))
+
+
+def _num(
+    default: float | int | None, lo: float, hi: float, unit: str = "", hex: bool = False
+) -> Any:
+    return field(default=default, metadata=_spec(lo=lo, hi=hi, unit=unit, hex=hex))
+
+
+@dataclass(frozen=True)
+class RobotSection:
+    """What robotd runs on and where it keeps state."""
+
+    #: "emulated": every part is a register-level emulator (no hardware needed);
+    #: "pi": the real buses (/dev/i2c-N, GPIO, serial, camera).
+    hardware: Literal["emulated", "pi"] = "emulated"
+    #: Calibration and recordings. Empty: $STATE_DIRECTORY (systemd), else
+    #: $XDG_STATE_HOME/robotd, else ~/.local/state/robotd.
+    state_dir: str = ""
+
+
+@dataclass(frozen=True)
+class I2CSection:
+    #: /dev/i2c-N; 1 on every Pi since the model B rev 2 (header pins 3 and 5).
+    bus: int = _num(1, 0, 31)
+
+
+@dataclass(frozen=True)
+class LidarSection:
+    """Garmin LIDAR-Lite v3 on I2C."""
+
+    address: int = _num(0x62, 0x03, 0x77, hex=True)
+    preset: str = "default"
+    busy_timeout_s: float = _num(0.1, 0.005, 5.0, "s")
+    retries: int = _num(3, 0, 20)
+    bias_every: int = _num(100, 1, 10000)
+
+
+@dataclass(frozen=True)
+class CompassSection:
+    """HMC5883L (0x1E) or QMC5883L (0x0D) on the same I2C bus."""
+
+    chip: Literal["auto", "hmc5883l", "qmc5883l"] = "auto"
+    #: Magnetic declination at the robot's site, degrees, east positive.
+    declination_deg: float = _num(0.0, -180.0, 180.0, "°")
+    #: Calibration file, relative to the state directory unless absolute.
+    calibration_file: str = "compass-calibration.json"
+
+
+@dataclass(frozen=True)
+class ServosSection:
+    #: "gpio": gpiozero AngularServo on two GPIO pins; "pca9685": channels of a PCA9685.
+    backend: Literal["gpio", "pca9685"] = "gpio"
+    pca9685_address: int = _num(0x40, 0x03, 0x77, hex=True)
+    #: Stop the pulses while holding still, so software PWM jitter cannot twitch the head.
+    release_when_idle: bool = True
+
+
+@dataclass(frozen=True)
+class ServoAxisSection:
+    """One pan/tilt servo. The pulse widths are those at the two angle limits."""
+
+    pin: int | None = _pin(None)
+    channel: int = _num(0, 0, 15)
+    min_angle_deg: float = _num(-90.0, -180.0, 180.0, "°")
+    max_angle_deg: float = _num(90.0, -180.0, 180.0, "°")
+    min_pulse_us: float = _num(500.0, 100.0, 3000.0, "µs")
+    max_pulse_us: float = _num(2500.0, 100.0, 3000.0, "µs")
+    speed_deg_per_s: float = _num(600.0, 1.0, 5000.0, "°/s")
+    settle_s: float = _num(0.08, 0.0, 2.0, "s")
+
+
+@dataclass(frozen=True)
+class MotorsSection:
+    """H-bridge inputs of the two drive sides (PWM on the direction pins)."""
+
+    left_forward: int | None = _pin(17)
+    left_backward: int | None = _pin(27)
+    right_forward: int | None = _pin(22)
+    right_backward: int | None = _pin(23)
+    left_enable: int | None = _pin(None)
+    right_enable: int | None = _pin(None)
+    #: Highest PWM fraction robotd commands, 0..1.
+    max_speed: float = _num(0.6, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class EncodersSection:
+    """Quadrature encoders, one per drive side."""
+
+    left_a: int | None = _pin(5)
+    left_b: int | None = _pin(6)
+    right_a: int | None = _pin(19)
+    right_b: int | None = _pin(26)
+    #: Quadrature cycles per wheel revolution (gpiozero counts one step per cycle).
+    ticks_per_rev: int = _num(20, 1, 100000)
+    wheel_diameter_m: float = _num(0.065, 0.01, 1.0, "m")
+    #: Distance between the left and right wheels' contact lines.
+    track_width_m: float = _num(0.15, 0.02, 2.0, "m")
+    invert_left: bool = False
+    invert_right: bool = False
+
+
+@dataclass(frozen=True)
+class UltrasonicSection:
+    """Three HC-SR04: TRIG straight, ECHO through a 330 Ω / 470 Ω divider."""
+
+    front_trigger: int | None = _pin(24)
+    front_echo: int | None = _pin(25)
+    left_trigger: int | None = _pin(20)
+    left_echo: int | None = _pin(21)
+    right_trigger: int | None = _pin(7)
+    right_echo: int | None = _pin(8)
+    max_distance_m: float = _num(4.0, 0.1, 4.5, "m")
+    timeout_s: float = _num(0.06, 0.01, 1.0, "s")
+    #: The drive stops when an obstacle is nearer than these.
+    stop_front_m: float = _num(0.25, 0.02, 4.0, "m")
+    stop_left_m: float = _num(0.12, 0.02, 4.0, "m")
+    stop_right_m: float = _num(0.12, 0.02, 4.0, "m")
+
+
+@dataclass(frozen=True)
+class GpsSection:
+    enabled: bool = True
+    port: str = "/dev/serial0"
+    baud: int = _num(9600, 1200, 921600)
+    read_timeout_s: float = _num(0.2, 0.01, 5.0, "s")
+    #: Seconds within which `robotd check` expects NMEA sentences.
+    check_timeout_s: float = _num(3.0, 0.5, 60.0, "s")
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    enabled: bool = True
+    #: V4L2 index ("0") or a device path (/dev/v4l/by-id/... survives re-plugging).
+    device: str = "0"
+    backend: Literal["auto", "opencv", "picamera2"] = "auto"
+    width: int = _num(320, 32, 4096, "px")
+    height: int = _num(240, 32, 4096, "px")
+
+
+@dataclass(frozen=True)
+class EmulationSection:
+    """Only for `hardware = "emulated"`: faults to inject, and the noise seed."""
+
+    faults: tuple[str, ...] = ()
+    seed: int = _num(0, 0, 2**31 - 1)
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotSection = field(default_factory=RobotSection)
+    i2c: I2CSection = field(default_factory=I2CSection)
+    lidar: LidarSection = field(default_factory=LidarSection)
+    compass: CompassSection = field(default_factory=CompassSection)
+    servos: ServosSection = field(default_factory=ServosSection)
+    pan: ServoAxisSection = field(default_factory=lambda: ServoAxisSection(pin=12, channel=0))
+    tilt: ServoAxisSection = field(
+        default_factory=lambda: ServoAxisSection(
+            pin=13,
+            channel=1,
+            min_angle_deg=-45.0,
+            max_angle_deg=45.0,
+            min_pulse_us=1000.0,
+            max_pulse_us=2000.0,
+        )
+    )
+    motors: MotorsSection = field(default_factory=MotorsSection)
+    encoders: EncodersSection = field(default_factory=EncodersSection)
+    ultrasonic: UltrasonicSection = field(default_factory=UltrasonicSection)
+    gps: GpsSection = field(default_factory=GpsSection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    emulation: EmulationSection = field(default_factory=EmulationSection)
+
+    @property
+    def emulated(self) -> bool:
+        return self.robot.hardware == "emulated"
+
+
+# ------------------------------------------------------------------------ loading
+
+
+def load_config(
+    path: str | Path | None = None, *, overrides: dict[str, Any] | None = None
+) -> Config:
+    """Read and validate a configuration file; None gives the built-in default.
+
+    :param overrides: nested ``{section: {key: value}}`` applied on top (command-line flags).
+    :raises ConfigError: naming the file, the key and what was expected.
+    """
+    name = str(path) if path is not None else "<built-in default>"
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            raw = Path(path).read_bytes()
+        except FileNotFoundError:
+            raise ConfigError(name, "", "no such file") from None
+        except OSError as exc:
+            raise ConfigError(name, "", f"cannot read: {exc.strerror}") from None
+        if len(raw) > 1_000_000:
+            raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise ConfigError(name, "", "not UTF-8 text") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(name, "", f"not valid TOML: {exc}") from None
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {}).update(values)
+    config: Config = _build(Config, data, name, "")
+    _check_consistency(config, name)
+    return config
+
+
+def config_from_dict(data: dict[str, Any], name: str = "<dict>") -> Config:
+    """Validate an already-parsed mapping (tests, replayed recordings)."""
+    config: Config = _build(Config, data, name, "")
+    _check_consistency(config, name)
+    return config
+
+
+def _build(cls: type[Any], data: Any, file: str, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(file, prefix.rstrip("."), f"expected a table [{prefix.rstrip('.')}]")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = prefix + unknown[0]
+        kind = "section" if not prefix else "key"
+        raise ConfigError(
+            file, key, f"unknown {kind}; expected one of: {', '.join(sorted(fields))}"
+        )
+    values: dict[str, Any] = {}
+    defaults = cls()
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        key = prefix + name
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            # Sections with non-default defaults (pan, tilt) start from those.
+            base = getattr(defaults, name)
+            merged = {k.name: getattr(base, k.name) for k in dataclasses.fields(base)}
+            built = _build(type(base), data[name], file, key + ".")
+            merged.update({k: getattr(built, k) for k in data[name]})
+            values[name] = type(base)(**merged)
+        else:
+            values[name] = _value(hint, data[name], file, key, f.metadata)
+    return cls(**values)
+
+
+def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str, Any]) -> Any:
+    origin = get_origin(hint)
+    args = get_args(hint)
+    if origin is Literal:
+        if value not in args:
+            choices = ", ".join(repr(a) for a in args)
+            raise ConfigError(file, key, f"expected one of {choices}, got {value!r}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        # Only `T | None` appears: TOML has no null, so absence already means None.
+        inner = next(a for a in args if a is not type(None))
+        return _value(inner, value, file, key, meta)
+    if origin is tuple:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(file, key, f"expected a list of strings, got {value!r}")
+        if key == "emulation.faults":
+            for item in value:
+                if item not in FAULTS:
+                    raise ConfigError(
+                        file, key, f"unknown fault {item!r}; expected any of: {', '.join(FAULTS)}"
+                    )
+        return tuple(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(file, key, f"expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(file, key, f"expected an integer{_range_text(meta)}, got {value!r}")
+        _check_range(value, file, key, meta)
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(file, key, f"expected a number{_range_text(meta)}, got {value!r}")
+        _check_range(value, file, key, meta)
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(file, key, f"expected a string, got {value!r}")
+        if key == "lidar.preset" and value not in PRESETS:
+            raise ConfigError(file, key, f"expected one of {', '.join(PRESETS)}, got {value!r}")
+        return value
+    raise TypeError(f"config key {key} has an unsupported type {hint!r}")  # pragma: no cover
+
+
+def _fmt(value: float, meta: typing.Mapping[str, Any]) -> str:
+    if meta.get("hex"):
+        return f"{int(value):#04x}"
+    return f"{value:g}"
+
+
+def _range_text(meta: typing.Mapping[str, Any]) -> str:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is None or hi is None:
+        return ""
+    if meta.get("pin"):
+        return f" GPIO number {lo}..{hi}"
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    return f" in {_fmt(lo, meta)}..{_fmt(hi, meta)}{unit}"
+
+
+def _expected(meta: typing.Mapping[str, Any]) -> str:
+    return (
+        "a GPIO number" + _range_text(meta)[12:]
+        if meta.get("pin")
+        else "a value" + _range_text(meta)
+    )
+
+
+def _check_range(value: float, file: str, key: str, meta: typing.Mapping[str, Any]) -> None:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        shown = f"{value} ({int(value):#04x})" if meta.get("hex") else f"{value:g}"
+        raise ConfigError(file, key, f"expected {_expected(meta)}, got {shown}")
+
+
+def _check_consistency(config: Config, file: str) -> None:
+    for name in ("pan", "tilt"):
+        axis: ServoAxisSection = getattr(config, name)
+        if axis.min_angle_deg >= axis.max_angle_deg:
+            raise ConfigError(
+                file,
+                f"{name}.min_angle_deg",
+                f"must be below {name}.max_angle_deg ({axis.max_angle_deg:g})",
+            )
+        if axis.min_pulse_us >= axis.max_pulse_us:
+            raise ConfigError(
+                file,
+                f"{name}.min_pulse_us",
+                f"must be below {name}.max_pulse_us ({axis.max_pulse_us:g})",
+            )
+        if config.servos.backend == "gpio" and axis.pin is None:
+            raise ConfigError(
+                file, f"{name}.pin", 'expected a GPIO number with servos.backend = "gpio"'
+            )
+    us = config.ultrasonic
+    for side in ("front", "left", "right"):
+        stop = getattr(us, f"stop_{side}_m")
+        if stop >= us.max_distance_m:
+            raise ConfigError(
+                file,
+                f"ultrasonic.stop_{side}_m",
+                f"must be below ultrasonic.max_distance_m ({us.max_distance_m:g})",
+            )
+    _check_pins(config, file)
+
+
+def _check_pins(config: Config, file: str) -> None:
+    """Each GPIO is used once; the I2C and (with a UART GPS) serial pins are taken."""
+    used: dict[int, str] = dict(I2C1_PINS)
+    if config.gps.enabled and config.gps.port in UART_PORTS:
+        used.update(UART_PINS)
+    sections: list[tuple[str, Any]] = [
+        ("motors", config.motors),
+        ("encoders", config.encoders),
+        ("ultrasonic", config.ultrasonic),
+    ]
+    if config.servos.backend == "gpio":
+        sections[:0] = [("pan", config.pan), ("tilt", config.tilt)]
+    for section_name, section in sections:
+        for f in dataclasses.fields(section):
+            if not f.metadata.get("pin"):
+                continue
+            pin = getattr(section, f.name)
+            if pin is None:
+                continue
+            key = f"{section_name}.{f.name}"
+            if pin in used:
+                raise ConfigError(file, key, f"GPIO{pin} is already used by {used[pin]}")
+            used[pin] = key
+
+
+# ------------------------------------------------------------------------ showing
+
+
+def to_toml(config: Config) -> str:
+    """The effective configuration as TOML that :func:`load_config` reads back unchanged."""
+    lines: list[str] = []
+    for section in dataclasses.fields(config):
+        value = getattr(config, section.name)
+        lines.append(f"[{section.name}]")
+        for f in dataclasses.fields(value):
+            item = getattr(value, f.name)
+            if item is None:
+                lines.append(f"# {f.name} = (not set)")
+                continue
+            lines.append(f"{f.name} = {_toml_scalar(item, f.metadata)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_scalar(value: Any, meta: typing.Mapping[str, Any]) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return f"{value:#04x}" if meta.get("hex") else str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_scalar(v, {}) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")  # pragma: no cover

@@ -1,0 +1,171 @@
+"""Logs an operator can tail over ssh: one line per event, ``key=value`` tokens.
+
+Messages are written as an event name followed by ``key=value`` tokens
+(``lidar retry errno=121 attempt=2``), so ``journalctl -u robotd -g errno=121`` and
+``grep`` find them. Three renderings of the same record:
+
+* under journald (``$JOURNAL_STREAM`` set: systemd connected stdout to the journal): a
+  syslog ``<N>`` priority prefix and nothing else, because the journal records time, pid
+  and unit itself, and ``journalctl -p warning`` then works;
+* on a terminal or a pipe: ``time level logger: message``;
+* ``--log-format json``: one JSON object per line, the ``key=value`` tokens as fields.
+
+Repeated identical warnings (a dead I2C device failing 50 times a second) are rate-limited:
+the first passes, repeats within ``interval_s`` are counted, and the next one after the
+interval passes with ``repeated=N``. Without this, journald's own rate limit would
+silence every message of the unit for a while.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import sys
+import threading
+import time
+from typing import IO, Literal
+
+#: logging level -> syslog priority (sd-daemon(3)).
+SYSLOG_PRIORITY = {
+    logging.CRITICAL: 2,
+    logging.ERROR: 3,
+    logging.WARNING: 4,
+    logging.INFO: 6,
+    logging.DEBUG: 7,
+}
+_TOKEN = re.compile(r"(?P<key>[A-Za-z_][A-Za-z0-9_.]*)=(?P<value>\"[^\"]*\"|\S+)")
+
+
+def syslog_priority(levelno: int) -> int:
+    for level in (logging.CRITICAL, logging.ERROR, logging.WARNING, logging.INFO):
+        if levelno >= level:
+            return SYSLOG_PRIORITY[level]
+    return SYSLOG_PRIORITY[logging.DEBUG]
+
+
+def _short_name(name: str) -> str:
+    return name.removeprefix("robotd.")
+
+
+class JournalFormatter(logging.Formatter):
+    """``<N>logger: message`` for journald."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = (
+            f"<{syslog_priority(record.levelno)}>{_short_name(record.name)}: {record.getMessage()}"
+        )
+        if record.exc_info:
+            text += " exception=" + json.dumps(self.formatException(record.exc_info))
+        return text
+
+
+class PlainFormatter(logging.Formatter):
+    """``2026-12-13T05:44:45.123 WARNING lidar: message`` for a terminal or a file."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(record.created))
+        text = (
+            f"{stamp}.{int(record.msecs):03d} {record.levelname:<7} "
+            f"{_short_name(record.name)}: {record.getMessage()}"
+        )
+        if record.exc_info:
+            text += "\n" + self.formatException(record.exc_info)
+        return text
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line; ``key=value`` tokens of the message become fields."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        message = record.getMessage()
+        entry: dict[str, object] = {
+            "ts": round(record.created, 6),
+            "level": record.levelname.lower(),
+            "logger": _short_name(record.name),
+            "msg": message,
+        }
+        for match in _TOKEN.finditer(message):
+            value = match.group("value").strip('"')
+            entry.setdefault(match.group("key"), _typed(value))
+        if record.exc_info:
+            entry["exception"] = self.formatException(record.exc_info)
+        return json.dumps(entry, ensure_ascii=False)
+
+
+def _typed(value: str) -> object:
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return value
+
+
+class RateLimitFilter(logging.Filter):
+    """Lets the first of identical WARNING-or-worse records through, counts the rest.
+
+    Identical means same logger, level and rendered message. After ``interval_s`` the next
+    identical record passes again carrying ``repeated=N``: how many were held back.
+    """
+
+    def __init__(self, interval_s: float = 10.0) -> None:
+        super().__init__()
+        self.interval_s = interval_s
+        self._seen: dict[tuple[str, int, str], tuple[float, int]] = {}
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:
+            return True
+        key = (record.name, record.levelno, record.getMessage())
+        now = record.created
+        with self._lock:
+            if len(self._seen) > 1000:  # many distinct messages: forget the old ones
+                self._seen = {k: v for k, v in self._seen.items() if now - v[0] < self.interval_s}
+            first, held = self._seen.get(key, (None, 0))
+            if first is None:
+                self._seen[key] = (now, 0)
+                return True
+            if now - first < self.interval_s:
+                self._seen[key] = (first, held + 1)
+                return False
+            self._seen[key] = (now, 0)
+        if held:
+            record.msg = f"{record.getMessage()} repeated={held}"
+            record.args = None
+        return True
+
+
+def setup_logging(
+    level: str = "info",
+    fmt: Literal["auto", "plain", "journal", "json"] = "auto",
+    stream: IO[str] | None = None,
+    rate_limit_s: float = 10.0,
+) -> logging.Handler:
+    """Install robotd's handler on the root logger; returns it.
+
+    ``fmt="auto"`` picks journal when ``$JOURNAL_STREAM`` is set, plain otherwise.
+    """
+    if fmt == "auto":
+        fmt = "journal" if os.environ.get("JOURNAL_STREAM") else "plain"
+    formatter: logging.Formatter = {
+        "plain": PlainFormatter(),
+        "journal": JournalFormatter(),
+        "json": JsonFormatter(),
+    }[fmt]
+    handler = logging.StreamHandler(stream if stream is not None else sys.stderr)
+    handler.setFormatter(formatter)
+    handler.addFilter(RateLimitFilter(rate_limit_s))
+    root = logging.getLogger()
+    for old in list(root.handlers):
+        if getattr(old, "_robotd", False):
+            root.removeHandler(old)
+    handler._robotd = True  # type: ignore[attr-defined]
+    root.addHandler(handler)
+    numeric = logging.getLevelName(level.upper())
+    if not isinstance(numeric, int):
+        raise ValueError(f"unknown log level {level!r}; expected debug, info, warning or error")
+    root.setLevel(numeric)
+    return handler
