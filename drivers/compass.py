@@ -185,6 +185,24 @@ class Compass:
     def read_field(self) -> MagneticField:
         raise NotImplementedError
 
+    def read_heading(self, samples: int = 8) -> float | None:
+        """Heading from the mean of ``samples`` readings, degrees; None if all overflowed.
+
+        One reading carries the chip's noise (about 0.2 µT RMS, 0.5° on a 25 µT horizontal
+        field); a stationary robot averages eight (0.8 s at the QMC's 10 Hz).
+        """
+        xs, ys = [], []
+        for _ in range(samples):
+            field = self.read_field()
+            if not field.overflow:
+                xs.append(field.x_ut)
+                ys.append(field.y_ut)
+        if not xs:
+            return None
+        return heading_deg(
+            sum(xs) / len(xs), sum(ys) / len(ys), self.calibration, self.declination_deg
+        )
+
     def heading(self, field: MagneticField) -> float | None:
         """Heading of a reading in degrees, None if it overflowed."""
         if field.overflow:

@@ -17,7 +17,8 @@ A fix is output only when the receiver says it is valid: GGA fix quality 1-5 (GP
 PPS, RTK fixed/float) with latitude and longitude present. Empty position fields never
 become 0, 0 (pynmea2 returns 0.0 for them). Sentences that carry a position must have a
 checksum. RMC contributes date, speed and course to the GGA fix of the same second; a
-receiver that sends RMC but no GGA gets fixes from RMC (status A, mode not N).
+receiver that sends RMC but no GGA gets fixes from RMC (status A, mode not N), each one
+second late, because only the next RMC shows that no GGA was coming.
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ class NmeaDecoder:
         self.counters: Counter[str] = Counter()
         self._rmc: pynmea2.RMC | None = None
         self._gga_seen = False
+        self._held_rmc_fix: GpsFix | None = None
 
     def feed(self, chunk: bytes, received_ns: int = 0) -> list[GpsFix]:
         fixes: list[GpsFix] = []
@@ -161,6 +163,9 @@ class NmeaDecoder:
         return fix
 
     def _from_rmc(self, rmc: pynmea2.RMC, received_ns: int) -> GpsFix | None:
+        # An RMC-only fix is held until the next RMC: if a GGA of the same second arrives
+        # meanwhile, that GGA carries the fix (with altitude) and the held one is dropped.
+        held, self._held_rmc_fix = self._held_rmc_fix, None
         # pynmea2's RMC.is_valid also demands nav_status S/C/U, which u-blox NMEA 4.1
         # receivers never send (pynmea2#162): judge status and FAA mode ourselves.
         mode = getattr(rmc, "mode_indicator", "") or ""
@@ -168,26 +173,36 @@ class NmeaDecoder:
         if not valid or rmc.timestamp is None:
             self._rmc = None
             self.counters["no_fix"] += 1
-            return None
+            return self._release(held)
         self._rmc = rmc
-        if self._gga_seen:
-            return None  # the GGA of this second will carry it
-        fix = GpsFix(
-            time_utc=_naive_time(rmc.timestamp),
-            date_utc=rmc.datestamp,
-            latitude_deg=float(rmc.latitude),
-            longitude_deg=float(rmc.longitude),
-            altitude_m=None,
-            quality=1,
-            satellites=None,
-            hdop=None,
-            speed_m_s=_speed(rmc),
-            course_deg=_float(rmc.true_course),
-            talker=rmc.talker,
-            received_ns=received_ns,
-        )
-        self.counters["fixes"] += 1
-        return fix
+        if not self._gga_seen:
+            self._held_rmc_fix = GpsFix(
+                time_utc=_naive_time(rmc.timestamp),
+                date_utc=rmc.datestamp,
+                latitude_deg=float(rmc.latitude),
+                longitude_deg=float(rmc.longitude),
+                altitude_m=None,
+                quality=1,
+                satellites=None,
+                hdop=None,
+                speed_m_s=_speed(rmc),
+                course_deg=_float(rmc.true_course),
+                talker=rmc.talker,
+                received_ns=received_ns,
+            )
+        return self._release(held)
+
+    def _release(self, held: GpsFix | None) -> GpsFix | None:
+        if held is not None and not self._gga_seen:
+            self.counters["fixes"] += 1
+            return held
+        return None
+
+    def flush(self) -> list[GpsFix]:
+        """End of stream: the fix held back from an RMC-only receiver, if any."""
+        held, self._held_rmc_fix = self._held_rmc_fix, None
+        fix = self._release(held)
+        return [fix] if fix is not None else []
 
 
 def decode_fixes(chunks: Iterable[bytes]) -> Iterator[GpsFix]:
@@ -195,6 +210,7 @@ def decode_fixes(chunks: Iterable[bytes]) -> Iterator[GpsFix]:
     decoder = NmeaDecoder()
     for chunk in chunks:
         yield from decoder.feed(chunk)
+    yield from decoder.flush()
 
 
 class GpsReceiver:

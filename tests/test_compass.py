@@ -1,0 +1,147 @@
+"""HMC5883L and QMC5883L drivers against their register-level emulators."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from drivers.compass import (
+    HMC5883L,
+    QMC5883L,
+    CompassCalibration,
+    fit_calibration,
+    heading_deg,
+    probe_compass,
+)
+from drivers.emulated.compass import HMC5883LEmulator, QMC5883LEmulator
+from drivers.emulated.smbus import EmulatedSMBus
+from drivers.errors import SensorNotFound
+
+EARTH_UT = 22.0  # horizontal component
+HARD_IRON_UT = (30.0, -18.0)  # 30 µT and more: larger than the Earth's field itself
+SOFT_IRON = (1.08, 0.93)
+
+
+class Turntable:
+    """The field a board on a turning robot measures: Earth + soft iron + hard iron."""
+
+    def __init__(self) -> None:
+        self.heading_deg = 0.0
+
+    def field(self) -> tuple[float, float, float]:
+        h = math.radians(self.heading_deg)
+        x = EARTH_UT * math.cos(h) * SOFT_IRON[0] + HARD_IRON_UT[0]
+        y = EARTH_UT * math.sin(h) * SOFT_IRON[1] + HARD_IRON_UT[1]
+        return x, y, -40.0
+
+
+def angle_error(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("chip", ["hmc5883l", "qmc5883l"])
+def test_compass_heading_within_1_degree_after_calibration(chip: str) -> None:
+    table = Turntable()
+    bus = EmulatedSMBus()
+    if chip == "hmc5883l":
+        bus.attach(0x1E, HMC5883LEmulator(table.field, noise_ut=0.2, seed=1))
+    else:
+        bus.attach(0x0D, QMC5883LEmulator(table.field, noise_ut=0.2, seed=1))
+    compass = probe_compass(bus)
+    assert compass.chip.lower() == chip
+    samples = []
+    for step in range(0, 450, 5):  # a turn and a quarter, as `robotd calibrate compass` does
+        table.heading_deg = step % 360
+        reading = compass.read_field()
+        samples.append((reading.x_ut, reading.y_ut))
+    uncalibrated = []
+    compass.calibration = fit_calibration(samples)
+    assert compass.calibration.offset_x_ut == pytest.approx(HARD_IRON_UT[0], abs=0.5)
+    assert compass.calibration.offset_y_ut == pytest.approx(HARD_IRON_UT[1], abs=0.5)
+    worst = 0.0
+    for step in range(0, 360, 7):
+        table.heading_deg = step + 0.5
+        heading = compass.read_heading(samples=8)
+        assert heading is not None
+        reading = compass.read_field()
+        worst = max(worst, angle_error(heading, table.heading_deg))
+        uncalibrated.append(angle_error(heading_deg(reading.x_ut, reading.y_ut), table.heading_deg))
+    assert worst < 1.0
+    assert max(uncalibrated) > 30.0  # the offset matters: without calibration it is useless
+
+
+def test_hmc5883l_axis_order_and_big_endian() -> None:
+    bus = EmulatedSMBus()
+    bus.attach(0x1E, HMC5883LEmulator(lambda: (10.0, -20.0, 30.0)))
+    compass = HMC5883L(bus)
+    compass.configure()
+    field = compass.read_field()
+    # gain 1: 1090 LSb/gauss, 10.9 per µT; counts are whole numbers
+    assert field.x_ut == pytest.approx(10.0, abs=0.1)
+    assert field.y_ut == pytest.approx(-20.0, abs=0.1)
+    assert field.z_ut == pytest.approx(30.0, abs=0.1)
+    raw = bus.read_i2c_block_data(0x1E, 0x03, 6)
+    assert raw[2:4] == list((round(30.0 * 10.9) & 0xFFFF).to_bytes(2, "big"))  # Z second
+
+
+def test_qmc5883l_axis_order_little_endian() -> None:
+    bus = EmulatedSMBus()
+    bus.attach(0x0D, QMC5883LEmulator(lambda: (10.0, -20.0, 30.0)))
+    compass = QMC5883L(bus)
+    compass.configure()
+    field = compass.read_field()
+    assert (field.x_ut, field.y_ut, field.z_ut) == pytest.approx((10.0, -20.0, 30.0), abs=0.05)
+    raw = bus.read_i2c_block_data(0x0D, 0x00, 6)
+    assert raw[0:2] == list(round(10.0 * 30).to_bytes(2, "little"))
+
+
+@pytest.mark.parametrize(
+    ("emulator", "address", "field"),
+    [(HMC5883LEmulator, 0x1E, (300.0, 0.0, 0.0)), (QMC5883LEmulator, 0x0D, (0.0, 1200.0, 0.0))],
+)
+def test_compass_overflow_is_reported_not_turned_into_a_heading(
+    emulator: type[HMC5883LEmulator] | type[QMC5883LEmulator],
+    address: int,
+    field: tuple[float, float, float],
+) -> None:
+    bus = EmulatedSMBus()
+    bus.attach(address, emulator(lambda: field))
+    compass = probe_compass(bus)
+    reading = compass.read_field()
+    assert reading.overflow
+    assert compass.heading(reading) is None
+    assert compass.overflows == 1
+
+
+def test_probe_prefers_hmc_and_fails_clearly_when_nothing_answers() -> None:
+    bus = EmulatedSMBus()
+    with pytest.raises(SensorNotFound, match="no compass found"):
+        probe_compass(bus)
+    bus.attach(0x1E, HMC5883LEmulator(lambda: (1.0, 2.0, 3.0)))
+    bus.attach(0x0D, QMC5883LEmulator(lambda: (1.0, 2.0, 3.0)))
+    assert probe_compass(bus).chip == "HMC5883L"
+    assert probe_compass(bus, chip="qmc5883l").chip == "QMC5883L"
+
+
+def test_declination_and_heading_convention() -> None:
+    # X forward, Y left: field along +X is north, along +Y is 90° (east of the nose).
+    assert heading_deg(20.0, 0.0) == pytest.approx(0.0)
+    assert heading_deg(0.0, 20.0) == pytest.approx(90.0)
+    assert heading_deg(20.0, 0.0, declination_deg=-5.0) == pytest.approx(355.0)
+
+
+def test_calibration_round_trips_through_a_file(tmp_path: Path) -> None:
+    calibration = CompassCalibration(1.5, -2.5, 1.01, 0.99)
+    path = tmp_path / "state" / "compass.json"
+    calibration.save(path)
+    assert CompassCalibration.load(path) == calibration
+
+
+def test_calibration_rejects_a_partial_turn() -> None:
+    samples = [
+        (20 * math.cos(math.radians(a)), 20 * math.sin(math.radians(a))) for a in range(0, 180, 5)
+    ]
+    with pytest.raises(ValueError, match="need 270"):
+        fit_calibration(samples)
