@@ -1,0 +1,156 @@
+"""Differential-drive odometry, compass/wheel heading fusion, and a pose for any time.
+
+Wheel odometry (hardware.md §5.3): per update ``d = (d_R + d_L) / 2``,
+``Δψ = (d_R - d_L) / b`` (b the track width), integrated at the midpoint heading. It is
+good over a few metres and fast turns, and drifts without bound: a 1 % error in one wheel's
+size bends every straight line.
+
+The compass has no drift but is noisy and disturbed near steel and motors. The fusion is a
+complementary filter on the yaw: wheel yaw carries every change, and each compass reading
+pulls the estimate toward itself by ``dt / τ`` (τ = ``compass_time_constant_s``), so the
+compass corrects long-term drift while a fast turn is carried by the wheels.
+
+:class:`PoseHistory` keeps timestamped poses and interpolates between them, so each point
+uses the robot's pose at the time its samples were taken.
+
+Angles: yaw in radians, counter-clockwise from the world x axis (east); poses in metres.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Where the robot is at ``stamp_ns`` (on the daemon's clock)."""
+
+    stamp_ns: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+
+def wrap(rad: float) -> float:
+    """Wrap an angle to (-π, π]."""
+    wrapped = math.remainder(rad, 2 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+class DiffDriveOdometry:
+    """Integrates encoder ticks into a pose.
+
+    :param metres_per_tick: π × wheel diameter / ticks per revolution.
+    :param track_width_m: distance between the two wheel contact lines.
+    """
+
+    def __init__(self, metres_per_tick: float, track_width_m: float) -> None:
+        if metres_per_tick <= 0 or track_width_m <= 0:
+            raise ValueError("metres_per_tick and track_width_m must be positive")
+        self.metres_per_tick = metres_per_tick
+        self.track_width_m = track_width_m
+        self._last: tuple[int, int] | None = None
+
+    def step(self, left_ticks: int, right_ticks: int) -> tuple[float, float]:
+        """New total tick counts -> (distance travelled, yaw change) since the last call."""
+        if self._last is None:
+            self._last = (left_ticks, right_ticks)
+            return 0.0, 0.0
+        d_left = (left_ticks - self._last[0]) * self.metres_per_tick
+        d_right = (right_ticks - self._last[1]) * self.metres_per_tick
+        self._last = (left_ticks, right_ticks)
+        return (d_left + d_right) / 2.0, (d_right - d_left) / self.track_width_m
+
+
+class PoseEstimator:
+    """Wheel odometry with its yaw fused with the compass (complementary filter)."""
+
+    def __init__(
+        self,
+        odometry: DiffDriveOdometry,
+        *,
+        compass_time_constant_s: float = 2.0,
+        x_m: float = 0.0,
+        y_m: float = 0.0,
+        yaw_rad: float | None = None,
+    ) -> None:
+        self.odometry = odometry
+        self.tau_s = compass_time_constant_s
+        self.x_m, self.y_m = x_m, y_m
+        #: None until the first compass reading (or a given start yaw) sets it.
+        self.yaw_rad = yaw_rad
+        self._last_compass_ns: int | None = None
+
+    def wheels(self, left_ticks: int, right_ticks: int) -> None:
+        distance, turn = self.odometry.step(left_ticks, right_ticks)
+        yaw = self.yaw_rad or 0.0
+        mid = yaw + turn / 2.0
+        self.x_m += distance * math.cos(mid)
+        self.y_m += distance * math.sin(mid)
+        self.yaw_rad = wrap(yaw + turn)
+
+    def compass(self, yaw_rad: float, stamp_ns: int) -> None:
+        """A compass yaw (already converted from heading and declination)."""
+        if self.yaw_rad is None:
+            self.yaw_rad = wrap(yaw_rad)
+            self._last_compass_ns = stamp_ns
+            return
+        dt = 0.0 if self._last_compass_ns is None else (stamp_ns - self._last_compass_ns) / 1e9
+        self._last_compass_ns = stamp_ns
+        weight = min(1.0, max(0.0, dt) / self.tau_s)
+        self.yaw_rad = wrap(self.yaw_rad + weight * wrap(yaw_rad - self.yaw_rad))
+
+    def pose(self, stamp_ns: int) -> Pose:
+        return Pose(stamp_ns, self.x_m, self.y_m, self.yaw_rad or 0.0)
+
+
+class PoseHistory:
+    """Timestamped poses; :meth:`at` interpolates (yaw along the shorter way round).
+
+    Bounded: keeps the last ``capacity`` poses.
+    """
+
+    def __init__(self, capacity: int = 100_000) -> None:
+        self.capacity = capacity
+        self._stamps: list[int] = []
+        self._poses: list[Pose] = []
+
+    def __len__(self) -> int:
+        return len(self._poses)
+
+    def append(self, pose: Pose) -> None:
+        if self._stamps and pose.stamp_ns < self._stamps[-1]:
+            raise ValueError("poses must be appended in time order")
+        self._stamps.append(pose.stamp_ns)
+        self._poses.append(pose)
+        if len(self._poses) > self.capacity:
+            drop = len(self._poses) - self.capacity
+            del self._stamps[:drop], self._poses[:drop]
+
+    def latest(self) -> Pose | None:
+        return self._poses[-1] if self._poses else None
+
+    def all(self) -> list[Pose]:
+        return list(self._poses)
+
+    def at(self, stamp_ns: int) -> Pose:
+        """The pose at ``stamp_ns``; clamped to the first/last pose outside their span."""
+        if not self._poses:
+            return Pose(stamp_ns, 0.0, 0.0, 0.0)
+        i = bisect.bisect_left(self._stamps, stamp_ns)
+        if i == 0:
+            return self._poses[0]
+        if i == len(self._poses):
+            return self._poses[-1]
+        a, b = self._poses[i - 1], self._poses[i]
+        if b.stamp_ns == a.stamp_ns:
+            return b
+        f = (stamp_ns - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
+        return Pose(
+            stamp_ns,
+            a.x_m + f * (b.x_m - a.x_m),
+            a.y_m + f * (b.y_m - a.y_m),
+            wrap(a.yaw_rad + f * wrap(b.yaw_rad - a.yaw_rad)),
+        )
