@@ -27,7 +27,9 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-Image = np.ndarray[Any, np.dtype[np.uint8]]
+# OpenCV's stubs type images loosely; uint8 BGR or grey arrays throughout.
+Image = np.ndarray[Any, Any]
+_DILATE_KERNEL = np.ones((3, 3), np.uint8)
 Box = tuple[int, int, int, int]
 
 
@@ -78,7 +80,7 @@ class MotionDetector:
             return MotionResult(False, (), 0.0)
         diff = cv2.absdiff(self.background, grey)
         _, mask = cv2.threshold(diff, self.threshold, 255, cv2.THRESH_BINARY)
-        mask = cv2.dilate(mask, None, iterations=self.dilate_iterations)
+        mask = cv2.dilate(mask, _DILATE_KERNEL, iterations=self.dilate_iterations)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         boxes = tuple(
             tuple(int(v) for v in cv2.boundingRect(c))

@@ -9,6 +9,7 @@ import pytest
 from services.filters import (
     SEED001_EKF_GAIN,
     ExponentialMovingAverage,
+    FilterName,
     KalmanFilter1D,
     MedianFilter,
     MovingAverage,
@@ -86,15 +87,16 @@ def test_median_ignores_an_outlier_that_drags_the_mean() -> None:
 def test_filters_reduce_noise_on_emulated_lidar_samples() -> None:
     rng = random.Random(5)
     errors: dict[str, float] = {}
-    for name in ("median", "mean", "ema", "kalman"):
-        f = make_filter(name)  # type: ignore[arg-type]
+    names: tuple[FilterName, ...] = ("median", "mean", "ema", "kalman")
+    for name in names:
+        f = make_filter(name)
         total = 0.0
         for _ in range(400):
             samples = [3.0 + rng.gauss(0, 0.0125) for _ in range(10)]
             total += (f.estimate(samples) - 3.0) ** 2
         errors[name] = (total / 400) ** 0.5
-    for name, rms in errors.items():
-        assert rms < 0.0125, name  # every filter beats a single reading's σ
+    for filter_name, rms in errors.items():
+        assert rms < 0.0125, filter_name  # every filter beats a single reading's σ
     assert errors["mean"] < errors["ema"]  # the EMA weights late samples: more noise
 
 

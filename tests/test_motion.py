@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.emulated.frames import static_scene
-from services.motion import GateState, MotionDetector, MotionGate
+from services.motion import GateState, Image, MotionDetector, MotionGate
 
 
-def with_person(scene: np.ndarray, x: int) -> np.ndarray:  # type: ignore[type-arg]
+def with_person(scene: Image, x: int) -> Image:
     frame = scene.copy()
     frame[60:200, x : x + 40] = (25, 30, 40)  # dark clothes against a mid-grey wall
     return frame

@@ -43,6 +43,7 @@ def test_compass_corrects_wheel_drift_and_wheels_carry_a_fast_turn() -> None:
     est.wheels(-drift, drift)
     for k in range(1, 200):  # 20 s of compass at 10 Hz
         est.compass(0.0, int(k * 0.1e9))
+    assert est.yaw_rad is not None
     assert abs(est.yaw_rad) < 0.001
     # A fast 90° turn within 0.1 s: carried by the wheels at once.
     quarter = round((math.pi / 2) * TRACK / 2 / TICK)
