@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -33,6 +32,8 @@ os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", str(READ_TIMEOUT_S))
 
 import cv2  # noqa: E402 - after the timeout variable, on purpose
 import numpy as np  # noqa: E402
+
+from drivers.timing import SYSTEM, Timing, monotonic_ns  # noqa: E402
 
 log = logging.getLogger("robotd.camera")
 
@@ -112,16 +113,15 @@ class Camera:
         reopen_after: int = 3,
         backoff_s: float = 0.5,
         max_backoff_s: float = 30.0,
-        clock: Callable[[], float] = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
+        timing: Timing = SYSTEM,
     ) -> None:
         self._opener = opener
         self.shape = shape
         self.reopen_after = reopen_after
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
-        self._clock = clock
-        self._sleep = sleep
+        self._clock = timing.monotonic
+        self.timing = timing
         self._source: FrameSource | None = None
         self._failures_in_row = 0
         self._next_open = 0.0
@@ -162,7 +162,7 @@ class Camera:
             self._failures_in_row = 0
             self._current_backoff = self.backoff_s
             self.sequence += 1
-            return Frame(time.monotonic_ns(), image, self.sequence)
+            return Frame(monotonic_ns(self.timing), image, self.sequence)
         self.failed_reads += 1
         self._failures_in_row += 1
         if self._failures_in_row >= self.reopen_after:

@@ -27,13 +27,13 @@ import logging
 import math
 import os
 import threading
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from drivers.bus import I2CBus
 from drivers.errors import BusError, SensorNotFound
+from drivers.timing import SYSTEM, Timing, monotonic_ns
 
 log = logging.getLogger("robotd.compass")
 
@@ -168,14 +168,14 @@ class Compass:
         declination_deg: float = 0.0,
         calibration: CompassCalibration | None = None,
         lock: threading.Lock | threading.RLock | None = None,
-        clock_ns: Callable[[], int] = time.monotonic_ns,
+        timing: Timing = SYSTEM,
     ) -> None:
         self._bus = bus
         self.address = self.default_address if address is None else address
         self.declination_deg = declination_deg
         self.calibration = calibration or CompassCalibration()
         self._lock = lock if lock is not None else threading.RLock()
-        self._clock_ns = clock_ns
+        self.timing = timing
         #: Readings refused because an axis overflowed.
         self.overflows = 0
 
@@ -233,7 +233,7 @@ class HMC5883L(Compass):
         declination_deg: float = 0.0,
         calibration: CompassCalibration | None = None,
         lock: threading.Lock | threading.RLock | None = None,
-        clock_ns: Callable[[], int] = time.monotonic_ns,
+        timing: Timing = SYSTEM,
     ) -> None:
         super().__init__(
             bus,
@@ -241,7 +241,7 @@ class HMC5883L(Compass):
             declination_deg=declination_deg,
             calibration=calibration,
             lock=lock,
-            clock_ns=clock_ns,
+            timing=timing,
         )
         if gain not in HMC_GAIN_LSB_PER_GAUSS:
             raise ValueError(f"HMC5883L gain code {gain} outside 0..7")
@@ -273,7 +273,7 @@ class HMC5883L(Compass):
         if overflow:
             self.overflows += 1
         scale = 100.0 / HMC_GAIN_LSB_PER_GAUSS[self.gain]
-        return MagneticField(self._clock_ns(), x * scale, y * scale, z * scale, overflow)
+        return MagneticField(monotonic_ns(self.timing), x * scale, y * scale, z * scale, overflow)
 
 
 class QMC5883L(Compass):
@@ -308,7 +308,7 @@ class QMC5883L(Compass):
         if overflow:
             self.overflows += 1
         scale = 100.0 / QMC_LSB_PER_GAUSS
-        return MagneticField(self._clock_ns(), x * scale, y * scale, z * scale, overflow)
+        return MagneticField(monotonic_ns(self.timing), x * scale, y * scale, z * scale, overflow)
 
 
 def probe_compass(
@@ -318,7 +318,7 @@ def probe_compass(
     declination_deg: float = 0.0,
     calibration: CompassCalibration | None = None,
     lock: threading.Lock | threading.RLock | None = None,
-    clock_ns: Callable[[], int] = time.monotonic_ns,
+    timing: Timing = SYSTEM,
 ) -> Compass:
     """Find the compass on the bus, configure it and return its driver.
 
@@ -333,7 +333,7 @@ def probe_compass(
             declination_deg=declination_deg,
             calibration=calibration,
             lock=lock,
-            clock_ns=clock_ns,
+            timing=timing,
         )
         try:
             ident = hmc.identify()
@@ -350,7 +350,7 @@ def probe_compass(
             declination_deg=declination_deg,
             calibration=calibration,
             lock=lock,
-            clock_ns=clock_ns,
+            timing=timing,
         )
         try:
             ident_byte = qmc.identify()

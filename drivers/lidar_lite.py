@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import errno as errno_codes
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,6 +47,7 @@ from smbus2 import i2c_msg
 
 from drivers.bus import I2CBus
 from drivers.errors import RETRYABLE_ERRNOS, BusError, SensorNotFound, SensorTimeout
+from drivers.timing import SYSTEM, Timing, monotonic_ns
 
 DEFAULT_ADDRESS = 0x62
 
@@ -148,6 +148,7 @@ class LidarLiteV3:
     :param write_settle_s: pause after each register write; Garmin's library waits 1 ms
         "for robustness".
     :param poll_interval_s: pause between STATUS polls.
+    :param timing: clock and sleep (the simulator's virtual time, or the system's).
     :param lock: the lock that serialises this bus. Share one lock between every driver on
         the same bus: a pointer write and its read must not be split by another transfer.
     """
@@ -165,9 +166,7 @@ class LidarLiteV3:
         write_settle_s: float = 0.001,
         poll_interval_s: float = 0.0002,
         lock: threading.Lock | threading.RLock | None = None,
-        clock: Callable[[], float] = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
-        clock_ns: Callable[[], int] = time.monotonic_ns,
+        timing: Timing = SYSTEM,
     ) -> None:
         if preset not in PRESETS:
             raise ValueError(
@@ -187,9 +186,7 @@ class LidarLiteV3:
         self.write_settle_s = write_settle_s
         self.poll_interval_s = poll_interval_s
         self._lock = lock if lock is not None else threading.RLock()
-        self._clock = clock
-        self._sleep = sleep
-        self._clock_ns = clock_ns
+        self.timing = timing
         #: Measurements attempted so far (the bias-correction cadence counts these).
         self.measurements = 0
         #: Measurements that gave no distance, in a row; reset by a good one.
@@ -215,13 +212,13 @@ class LidarLiteV3:
                 if exc.errno not in RETRYABLE_ERRNOS or attempt == self.retries:
                     raise _RetriesExhausted(exc.errno) from exc
                 self.retried += 1
-                self._sleep(self.backoff_s * (2**attempt))
+                self.timing.sleep(self.backoff_s * (2**attempt))
         raise _RetriesExhausted(last_errno)  # pragma: no cover - loop always returns or raises
 
     def _write(self, register: int, value: int) -> None:
         self._transfer(lambda: self._bus.write_byte_data(self.address, register, value))
         if self.write_settle_s:
-            self._sleep(self.write_settle_s)
+            self.timing.sleep(self.write_settle_s)
 
     def _read_byte(self, register: int) -> int:
         def pointer_then_read() -> int:
@@ -264,7 +261,7 @@ class LidarLiteV3:
             except OSError as exc:
                 if exc.errno not in RETRYABLE_ERRNOS:
                     raise self._bus_error(_RetriesExhausted(exc.errno), "reset") from exc
-            self._sleep(RESET_SETTLE_S)
+            self.timing.sleep(RESET_SETTLE_S)
             self.measurements = 0
 
     def configure(self, preset: str | None = None) -> None:
@@ -329,7 +326,7 @@ class LidarLiteV3:
                 return self._failed(bias, f"bus error errno={exc.errno}", -1)
         self.consecutive_failures = 0
         return LidarReading(
-            stamp_ns=self._clock_ns(),
+            stamp_ns=monotonic_ns(self.timing),
             distance_m=((high << 8) | low) / 100.0,
             signal_strength=strength,
             status=status,
@@ -337,12 +334,12 @@ class LidarLiteV3:
         )
 
     def _wait_not_busy(self) -> int:
-        deadline = self._clock() + self.busy_timeout_s
+        deadline = self.timing.monotonic() + self.busy_timeout_s
         while True:
             status = self._read_byte(STATUS)
             if not status & STATUS_BUSY:
                 return status
-            if self._clock() >= deadline:
+            if self.timing.monotonic() >= deadline:
                 self.consecutive_failures += 1
                 self.failures["busy timeout"] += 1
                 raise SensorTimeout(
@@ -351,13 +348,13 @@ class LidarLiteV3:
                     part="lidar",
                 )
             if self.poll_interval_s:
-                self._sleep(self.poll_interval_s)
+                self.timing.sleep(self.poll_interval_s)
 
     def _failed(self, bias: bool, reason: str, status: int) -> LidarReading:
         self.consecutive_failures += 1
         self.failures[reason] += 1
         return LidarReading(
-            stamp_ns=self._clock_ns(),
+            stamp_ns=monotonic_ns(self.timing),
             distance_m=None,
             signal_strength=0,
             status=status,

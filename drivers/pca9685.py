@@ -11,11 +11,10 @@ make the servos twitch as software PWM does. At 50 Hz one count is 20 ms / 4096 
 from __future__ import annotations
 
 import threading
-import time
-from collections.abc import Callable
 
 from drivers.bus import I2CBus
 from drivers.errors import BusError
+from drivers.timing import SYSTEM, Timing
 
 DEFAULT_ADDRESS = 0x40
 MODE1 = 0x00
@@ -38,12 +37,12 @@ class PCA9685:
         *,
         frequency_hz: float = 50.0,
         lock: threading.Lock | threading.RLock | None = None,
-        sleep: Callable[[float], None] = time.sleep,
+        timing: Timing = SYSTEM,
     ) -> None:
         self._bus = bus
         self.address = address
         self._lock = lock if lock is not None else threading.RLock()
-        self._sleep = sleep
+        self._timing = timing
         prescale = round(OSCILLATOR_HZ / (4096 * frequency_hz)) - 1
         if not 3 <= prescale <= 255:
             raise ValueError(f"PCA9685 frequency {frequency_hz} Hz outside 24..1526 Hz")
@@ -59,7 +58,7 @@ class PCA9685:
                 self._bus.write_byte_data(self.address, MODE1, (old & 0x7F) | MODE1_SLEEP)
                 self._bus.write_byte_data(self.address, PRE_SCALE, self.prescale)
                 self._bus.write_byte_data(self.address, MODE1, old & ~MODE1_SLEEP & 0x7F)
-                self._sleep(0.005)  # oscillator start-up, 500 µs max; Adafruit waits 5 ms
+                self._timing.sleep(0.005)  # oscillator start-up, 500 µs max; Adafruit waits 5 ms
                 self._bus.write_byte_data(
                     self.address,
                     MODE1,

@@ -17,13 +17,12 @@ servo holds by friction and does not twitch with software-PWM jitter.
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from drivers.errors import ServoLimitError
 from drivers.pca9685 import PCA9685
+from drivers.timing import SYSTEM, Timing
 
 
 @dataclass(frozen=True)
@@ -121,13 +120,13 @@ class PanTiltServo:
         output: _Output,
         limits: ServoLimits,
         motion: ServoMotion,
-        clock: Callable[[], float] = time.monotonic,
+        timing: Timing = SYSTEM,
     ) -> None:
         self.name = name
         self.limits = limits
         self.motion = motion
         self._output = output
-        self._clock = clock
+        self._clock = timing.monotonic
         #: Last commanded angle; None until the first move (position unknown).
         self.angle_deg: float | None = None
         self.arrival_s = 0.0
@@ -142,9 +141,9 @@ class PanTiltServo:
         motion: ServoMotion,
         *,
         pin_factory: Any = None,
-        clock: Callable[[], float] = time.monotonic,
+        timing: Timing = SYSTEM,
     ) -> PanTiltServo:
-        return cls(name, _GpiozeroOutput(pin, limits, pin_factory), limits, motion, clock)
+        return cls(name, _GpiozeroOutput(pin, limits, pin_factory), limits, motion, timing)
 
     @classmethod
     def on_pca9685(
@@ -155,9 +154,9 @@ class PanTiltServo:
         limits: ServoLimits,
         motion: ServoMotion,
         *,
-        clock: Callable[[], float] = time.monotonic,
+        timing: Timing = SYSTEM,
     ) -> PanTiltServo:
-        return cls(name, _PCA9685Output(controller, channel, limits), limits, motion, clock)
+        return cls(name, _PCA9685Output(controller, channel, limits), limits, motion, timing)
 
     def move_to(self, angle_deg: float) -> float:
         """Command an angle; returns the clock time at which the horn has settled there."""

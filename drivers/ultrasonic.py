@@ -21,9 +21,10 @@ lock so only one pings at a time (no crosstalk), and a ping cycle is at least 60
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any
+
+from drivers.timing import SYSTEM, Timing, monotonic_ns
 
 #: Speed of sound in dry air at 20 °C, m/s (gpiozero uses 343.26).
 SPEED_OF_SOUND_M_S = 343.26
@@ -60,6 +61,7 @@ class Ultrasonic:
         cycle_s: float = 0.06,
         speed_of_sound_m_s: float = SPEED_OF_SOUND_M_S,
         pin_factory: Any = None,
+        timing: Timing = SYSTEM,
     ) -> None:
         from gpiozero import DigitalInputDevice, DigitalOutputDevice
 
@@ -68,6 +70,7 @@ class Ultrasonic:
         self.timeout_s = timeout_s
         self.cycle_s = cycle_s
         self.speed_of_sound_m_s = speed_of_sound_m_s
+        self.timing = timing
         self._trigger = DigitalOutputDevice(trigger, pin_factory=pin_factory)
         self._echo = DigitalInputDevice(echo, pull_up=False, pin_factory=pin_factory)
         self._factory = self._echo.pin_factory
@@ -92,31 +95,32 @@ class Ultrasonic:
     def read(self) -> UltrasonicReading:
         """One ping. Returns within ``timeout_s`` (plus the ping-cycle wait)."""
         with _PING_LOCK:
-            wait = self._last_ping + self.cycle_s - time.monotonic()
+            t = self.timing
+            wait = self._last_ping + self.cycle_s - t.monotonic()
             if wait > 0:
-                time.sleep(wait)
+                t.sleep(wait)
             if self._echo.value:
                 return self._miss("echo stuck high")
             self._rise.clear()
             self._fall.clear()
-            deadline = time.monotonic() + self.timeout_s
+            deadline = t.monotonic() + self.timeout_s
             self._trigger.on()
-            time.sleep(0.00001)  # ≥10 µs trigger pulse
+            t.sleep(0.00001)  # ≥10 µs trigger pulse
             self._trigger.off()
-            self._last_ping = time.monotonic()
-            if not self._rise.wait(max(0.0, deadline - time.monotonic())):
+            self._last_ping = t.monotonic()
+            if not t.wait(self._rise, deadline - t.monotonic()):
                 return self._miss("no echo")
-            if not self._fall.wait(max(0.0, deadline - time.monotonic())):
+            if not t.wait(self._fall, deadline - t.monotonic()):
                 return self._miss("echo too long")
             seconds = self._factory.ticks_diff(self._fall_ticks, self._rise_ticks)
         distance = seconds * self.speed_of_sound_m_s / 2.0
         if distance > self.max_distance_m:
             return self._miss("out of range")
-        return UltrasonicReading(time.monotonic_ns(), distance)
+        return UltrasonicReading(monotonic_ns(self.timing), distance)
 
     def _miss(self, reason: str) -> UltrasonicReading:
         self.misses[reason] = self.misses.get(reason, 0) + 1
-        return UltrasonicReading(time.monotonic_ns(), None, reason)
+        return UltrasonicReading(monotonic_ns(self.timing), None, reason)
 
     def close(self) -> None:
         self._trigger.close()

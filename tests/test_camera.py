@@ -6,6 +6,7 @@ import os
 
 from drivers.camera import Camera
 from drivers.emulated.frames import FrameSourceEmulator, static_scene
+from drivers.emulated.timing import ManualTiming
 
 
 def test_camera_module_sets_the_v4l2_read_timeout_before_cv2() -> None:
@@ -22,7 +23,6 @@ def test_camera_reads_frames_of_the_expected_shape() -> None:
 
 def test_camera_rejects_wrong_sizes_and_reopens_with_backoff_after_failures() -> None:
     scene = static_scene(320, 240)
-    now = [0.0]
     opened: list[FrameSourceEmulator] = []
 
     def opener() -> FrameSourceEmulator:
@@ -30,30 +30,31 @@ def test_camera_rejects_wrong_sizes_and_reopens_with_backoff_after_failures() ->
         opened.append(source)
         return source
 
-    camera = Camera(opener, shape=(240, 320), reopen_after=3, backoff_s=1.0, clock=lambda: now[0])
+    timing = ManualTiming()
+    camera = Camera(opener, shape=(240, 320), reopen_after=3, backoff_s=1.0, timing=timing)
     assert camera.read() is not None
     assert camera.read() is not None
     assert [camera.read() for _ in range(3)] == [None, None, None]  # unplugged
     assert opened[0].released
     assert camera.read() is None  # backing off: no reopen yet
     assert len(opened) == 1
-    now[0] = 1.5
+    timing.now_s = 1.5
     assert camera.read() is not None  # reopened after the backoff
     assert len(opened) == 2
     assert camera.failed_reads == 3
 
 
 def test_camera_that_never_opens_backs_off_exponentially() -> None:
-    now = [0.0]
+    timing = ManualTiming()
     attempts: list[float] = []
 
     def opener() -> FrameSourceEmulator:
-        attempts.append(now[0])
+        attempts.append(timing.now_s)
         return FrameSourceEmulator(lambda _n: static_scene(), opened=False)
 
-    camera = Camera(opener, backoff_s=0.5, max_backoff_s=2.0, clock=lambda: now[0])
+    camera = Camera(opener, backoff_s=0.5, max_backoff_s=2.0, timing=timing)
     for t in range(0, 80):
-        now[0] = t / 10
+        timing.now_s = t / 10
         assert camera.read() is None
     assert attempts[:5] == [0.0, 0.5, 1.5, 3.5, 5.5]
 

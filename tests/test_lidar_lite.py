@@ -10,6 +10,7 @@ import pytest
 
 from drivers.emulated.lidar_lite import LidarLiteEmulator
 from drivers.emulated.smbus import BusFaults, EmulatedSMBus
+from drivers.emulated.timing import ManualTiming
 from drivers.errors import SensorError, SensorNotFound, SensorTimeout
 from drivers.lidar_lite import (
     ACQ_CONFIG_REG,
@@ -157,15 +158,14 @@ def test_lidar_presets_are_written_by_name() -> None:
 
 
 def test_lidar_reset_tolerates_its_own_nack_and_waits_22_ms() -> None:
-    driver, device, _ = make()
+    timing = ManualTiming()
+    driver, device, _ = make(timing=timing)
+    driver.timing = timing
     driver.configure("max_range")
-    slept: list[float] = []
-    driver._sleep = slept.append
     driver.reset()
-    assert slept == [0.022]
+    assert timing.now_s == pytest.approx(0.022)
     assert device.registers[SIG_COUNT_VAL] == 0x80  # defaults restored
-    time.sleep(0.025)
-    assert driver.measure().ok
+    assert driver.measure().ok  # answering again after the 22 ms
 
 
 def test_lidar_absent_is_sensor_not_found_and_power_up_delay_recovers() -> None:

@@ -7,6 +7,7 @@ from gpiozero.pins.mock import MockFactory, MockPWMPin
 
 from drivers.emulated.pca9685 import PCA9685Emulator
 from drivers.emulated.smbus import EmulatedSMBus
+from drivers.emulated.timing import ManualTiming
 from drivers.errors import ServoLimitError
 from drivers.pca9685 import PCA9685
 from drivers.servo import PanTiltServo, ServoLimits, ServoMotion
@@ -47,9 +48,12 @@ def test_servo_out_of_limit_command_is_rejected_naming_the_limit(pin_factory: Mo
 
 
 def test_servo_settle_model_and_release(pin_factory: MockFactory) -> None:
-    now = [100.0]
     servo = PanTiltServo.on_gpio(
-        "pan", 12, LIMITS, ServoMotion(speed_deg_per_s=300.0, settle_s=0.05), clock=lambda: now[0]
+        "pan",
+        12,
+        LIMITS,
+        ServoMotion(speed_deg_per_s=300.0, settle_s=0.05),
+        timing=ManualTiming(100.0),
     )
     servo.move_to(0.0)
     assert servo.move_to(30.0) == pytest.approx(100.0 + 30.0 / 300.0 + 0.05)
@@ -65,7 +69,7 @@ def test_pca9685_servo_pulses_and_release() -> None:
     bus = EmulatedSMBus()
     chip = PCA9685Emulator()
     bus.attach(0x40, chip)
-    controller = PCA9685(bus, sleep=lambda _s: None)
+    controller = PCA9685(bus, timing=ManualTiming())
     assert chip.frequency_hz == pytest.approx(50.0, rel=0.01)
     servo = PanTiltServo.on_pca9685("pan", controller, 3, LIMITS, ServoMotion())
     for angle, expected in ((-80.0, 600.0), (-5.0, 1500.0), (70.0, 2400.0)):

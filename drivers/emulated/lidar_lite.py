@@ -13,7 +13,6 @@ like an unplugged sensor). Bus-level NACK/EIO come from :class:`BusFaults` on th
 from __future__ import annotations
 
 import random
-import time
 from collections.abc import Callable
 
 from drivers.emulated.smbus import I2CDevice, nack
@@ -31,6 +30,7 @@ from drivers.lidar_lite import (
     STATUS_INVALID_SIGNAL,
     UNIT_ID_HIGH,
 )
+from drivers.timing import SYSTEM, Timing
 
 _DEFAULTS = {0x02: 0x80, 0x04: 0x08, 0x11: 0x01, 0x12: 0x05, 0x1C: 0x00, 0x45: 0x14}
 _VELOCITY = 0x09
@@ -57,7 +57,7 @@ class LidarLiteEmulator(I2CDevice):
         occasional outlier; off gives exact whole-centimetre readings.
     :param outlier_probability: chance of a wild reading (a multipath or edge return).
     :param acquisition_time_s: how long the busy bit stays set after a measure command, in
-        the time of ``clock``. 1/270 s is the v3's typical rate; 0 for the fastest tests.
+        the time of ``timing``. 1/270 s is the v3's typical rate; 0 for the fastest tests.
     :param busy_polls: the busy bit is also set for at least this many STATUS reads.
     """
 
@@ -78,7 +78,7 @@ class LidarLiteEmulator(I2CDevice):
         power_up_delay_s: float = 0.0,
         present: bool = True,
         unit_id: int = 0x4C33,
-        clock: Callable[[], float] = time.monotonic,
+        timing: Timing = SYSTEM,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -91,9 +91,9 @@ class LidarLiteEmulator(I2CDevice):
         self.unhealthy = unhealthy
         self.present = present
         self.unit_id = unit_id
-        self._clock = clock
+        self._clock = timing.monotonic
         self._rng = random.Random(seed)
-        self._ready_at = clock() + power_up_delay_s
+        self._ready_at = timing.monotonic() + power_up_delay_s
         self._busy_until = 0.0
         self._polls_left = 0
         self._last_cm = 0
