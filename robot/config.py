@@ -140,6 +140,25 @@ class ServoAxisSection:
 
 
 @dataclass(frozen=True)
+class HeadSection:
+    """Where the LIDAR sits on the pan/tilt head (see services.geometry), metres.
+
+    The pan axis stands at (pan_axis_x_m, pan_axis_y_m, pan_axis_z_m) in the robot frame
+    (x forward, y left, z up from the floor under the turning centre); the tilt axis is
+    tilt_axis_forward_m ahead of and tilt_axis_up_m above it; the LIDAR's optical centre
+    lidar_forward_m ahead of and lidar_up_m above the tilt axis.
+    """
+
+    pan_axis_x_m: float = _num(0.05, -1.0, 1.0, "m")
+    pan_axis_y_m: float = _num(0.0, -1.0, 1.0, "m")
+    pan_axis_z_m: float = _num(0.25, 0.0, 2.0, "m")
+    tilt_axis_forward_m: float = _num(0.0, -0.5, 0.5, "m")
+    tilt_axis_up_m: float = _num(0.04, -0.5, 0.5, "m")
+    lidar_forward_m: float = _num(0.02, -0.5, 0.5, "m")
+    lidar_up_m: float = _num(0.015, -0.5, 0.5, "m")
+
+
+@dataclass(frozen=True)
 class MotorsSection:
     """H-bridge inputs of the two drive sides (PWM on the direction pins)."""
 
@@ -234,6 +253,7 @@ class Config:
             max_pulse_us=2000.0,
         )
     )
+    head: HeadSection = field(default_factory=HeadSection)
     motors: MotorsSection = field(default_factory=MotorsSection)
     encoders: EncodersSection = field(default_factory=EncodersSection)
     ultrasonic: UltrasonicSection = field(default_factory=UltrasonicSection)

@@ -26,6 +26,7 @@ from drivers.lidar_lite import LidarLiteV3
 from drivers.motors import DriveBase
 from drivers.pca9685 import PCA9685
 from drivers.servo import PanTiltServo, ServoLimits, ServoMotion
+from drivers.timing import SYSTEM, Timing
 from drivers.ultrasonic import Ultrasonic
 from robot.config import Config, ServoAxisSection
 
@@ -52,6 +53,7 @@ class Robot:
     """Every driver that could be built, and why the others could not."""
 
     config: Config
+    timing: Timing = SYSTEM
     i2c: I2CBus | None = None
     i2c_lock: threading.RLock = field(default_factory=threading.RLock)
     lidar: LidarLiteV3 | None = None
@@ -80,16 +82,27 @@ class Robot:
         self._closers.clear()
 
 
-def build_robot(config: Config) -> Robot:
-    """Open every configured part. Never raises for a missing or broken part."""
-    robot = Robot(config)
+def build_robot(config: Config, *, sim: Any = None, timing: Timing = SYSTEM) -> Robot:
+    """Open every configured part. Never raises for a missing or broken part.
+
+    With ``hardware = "emulated"`` the parts are the emulators of ``sim`` (a
+    :class:`robot.sim.robot.SimRobot`); without one, the ``room`` scenario on the wall
+    clock with a thread moving the body.
+    """
+    robot = Robot(config, timing=timing)
     pin_factory: Any = None
     gps_port = config.gps.port
     camera_opener: Callable[[], FrameSource]
     if config.emulated:
-        from robot.emulated import EmulatedRobot
+        emulator = sim
+        if emulator is None:
+            from robot.sim.robot import SimRobot
+            from robot.sim.scenarios import scenario
 
-        emulator = EmulatedRobot(config)
+            emulator = SimRobot(
+                config, scenario("room", config.emulation.seed), timing=timing, threaded=True
+            )
+            emulator.start_thread()
         robot.emulator = emulator
         robot._closers.append(emulator.close)
         robot.i2c = emulator.bus
@@ -108,7 +121,9 @@ def build_robot(config: Config) -> Robot:
     if config.gps.enabled:
         _attempt(robot, "gps", lambda: _open_gps(robot, gps_port))
     if config.camera.enabled:
-        cam = Camera(camera_opener, shape=(config.camera.height, config.camera.width))
+        cam = Camera(
+            camera_opener, shape=(config.camera.height, config.camera.width), timing=timing
+        )
         robot.camera = cam
         robot._closers.append(cam.close)
     return robot
@@ -158,6 +173,7 @@ def _build_i2c_parts(robot: Robot, config: Config) -> None:
         retries=config.lidar.retries,
         bias_every=config.lidar.bias_every,
         lock=robot.i2c_lock,
+        timing=robot.timing,
     )
     robot.lidar = lidar
 
@@ -172,6 +188,7 @@ def _build_i2c_parts(robot: Robot, config: Config) -> None:
             declination_deg=config.compass.declination_deg,
             calibration=calibration,
             lock=robot.i2c_lock,
+            timing=robot.timing,
         )
 
     robot.compass = _attempt(robot, "compass", compass)
@@ -179,7 +196,9 @@ def _build_i2c_parts(robot: Robot, config: Config) -> None:
         controller = _attempt(
             robot,
             "servos",
-            lambda: PCA9685(bus, config.servos.pca9685_address, lock=robot.i2c_lock),
+            lambda: PCA9685(
+                bus, config.servos.pca9685_address, lock=robot.i2c_lock, timing=robot.timing
+            ),
         )
         if controller is not None:
             robot.pan = PanTiltServo.on_pca9685(
@@ -258,6 +277,7 @@ def _build_gpio_parts(robot: Robot, config: Config, pin_factory: Any) -> None:
             max_distance_m=us.max_distance_m,
             timeout_s=us.timeout_s,
             pin_factory=pin_factory,
+            timing=robot.timing,
         )
         sensor = _attempt(robot, f"{side} ultrasonic", build_sensor)
         if sensor is not None:

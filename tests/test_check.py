@@ -13,7 +13,7 @@ from robot.hardware import build_robot
 
 
 def check(*faults: str) -> dict[str, tuple[bool, str, str]]:
-    config = Config(emulation=EmulationSection(faults=faults), gps=GpsSection(check_timeout_s=3.0))
+    config = Config(emulation=EmulationSection(faults=faults), gps=GpsSection(check_timeout_s=1.5))
     robot = build_robot(config)
     try:
         rows = run_checks(robot)
@@ -85,7 +85,9 @@ def test_render_shows_hint_lines() -> None:
 def test_calibrate_compass_on_the_emulated_robot_recovers_the_hard_iron(
     state_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from robot.emulated import HARD_IRON_UT
+    from robot.sim.robot import SimParams
+
+    hard_iron = SimParams().hard_iron_ut
 
     assert main(["calibrate", "compass", "--speed", "0.8", "--turns", "1.1"]) == 0
     out = capsys.readouterr().out
@@ -93,5 +95,5 @@ def test_calibrate_compass_on_the_emulated_robot_recovers_the_hard_iron(
     from drivers.compass import CompassCalibration
 
     calibration = CompassCalibration.load(state_dir / "compass-calibration.json")
-    assert calibration.offset_x_ut == pytest.approx(HARD_IRON_UT[0], abs=1.0)
-    assert calibration.offset_y_ut == pytest.approx(HARD_IRON_UT[1], abs=1.0)
+    assert calibration.offset_x_ut == pytest.approx(hard_iron[0], abs=1.0)
+    assert calibration.offset_y_ut == pytest.approx(hard_iron[1], abs=1.0)

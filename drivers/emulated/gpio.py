@@ -5,7 +5,9 @@
   cycles, one gpiozero step each.
 * :class:`EchoTriggerPin` is an HC-SR04 behind a trigger pin: driven high, it answers with
   an echo pulse whose length is the round trip to ``range_at()`` metres, or no echo at all
-  when ``range_at()`` is None (unplugged, nothing in range), or an echo stuck high.
+  when ``range_at()`` is None (unplugged, nothing in range), or an echo stuck high. With
+  ``synchronous=True`` the pulse is played at once on the factory's ``timing`` (the
+  simulator's virtual clock) instead of on a thread sleeping in real time.
 """
 
 from __future__ import annotations
@@ -65,11 +67,13 @@ class EchoTriggerPin(MockPWMPin):  # type: ignore[misc]
         echo_pin: MockPin | None = None,
         range_at: Callable[[], float | None] | None = None,
         stuck_high: bool = False,
+        synchronous: bool = False,
     ) -> None:
         super().__init__(factory, info)
         self.echo_pin = echo_pin
         self.range_at = range_at or (lambda: None)
         self.stuck_high = stuck_high
+        self.synchronous = synchronous
         self._echo_thread: threading.Thread | None = None
         self.pings = 0
 
@@ -84,11 +88,18 @@ class EchoTriggerPin(MockPWMPin):  # type: ignore[misc]
         distance = self.range_at()
         if distance is None:
             return  # nothing comes back: no edges at all
+        echo_time_s = 2.0 * distance / SPEED_OF_SOUND_M_S
+        if self.synchronous:
+            # Simulated time (the factory's timing): the whole pulse happens now, in order.
+            timing = self._factory.timing
+            timing.sleep(0.0005)
+            self.echo_pin.drive_high()
+            timing.sleep(echo_time_s)
+            self.echo_pin.drive_low()
+            return
         if self._echo_thread is not None:
             self._echo_thread.join()
-        self._echo_thread = threading.Thread(
-            target=self._echo, args=(2.0 * distance / SPEED_OF_SOUND_M_S,), daemon=True
-        )
+        self._echo_thread = threading.Thread(target=self._echo, args=(echo_time_s,), daemon=True)
         self._echo_thread.start()
 
     def _echo(self, echo_time_s: float) -> None:
