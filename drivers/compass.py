@@ -25,10 +25,9 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import threading
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.bus import I2CBus
@@ -88,17 +87,6 @@ class CompassCalibration:
 
     def apply(self, x_ut: float, y_ut: float) -> tuple[float, float]:
         return (x_ut - self.offset_x_ut) * self.scale_x, (y_ut - self.offset_y_ut) * self.scale_y
-
-    def save(self, path: Path) -> None:
-        """Write as JSON atomically (temporary file, fsync, rename)."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as out:
-            json.dump(asdict(self), out, indent=2)
-            out.write("\n")
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: Path) -> CompassCalibration:

@@ -228,6 +228,63 @@ class CameraSection:
 
 
 @dataclass(frozen=True)
+class SweepSection:
+    """The scan: pattern, samples per step, the range filter, and the stations.
+
+    Steps are visited in serpentine order (pan back and forth while tilt steps), so the
+    servos never fly back across the whole range. Defaults are seed 001's: 1° steps and
+    10 samples per step.
+    """
+
+    pan_from_deg: float = _num(-90.0, -180.0, 180.0, "°")
+    pan_to_deg: float = _num(90.0, -180.0, 180.0, "°")
+    pan_step_deg: float = _num(1.0, 0.1, 90.0, "°")
+    tilt_from_deg: float = _num(-10.0, -90.0, 90.0, "°")
+    tilt_to_deg: float = _num(40.0, -90.0, 90.0, "°")
+    tilt_step_deg: float = _num(1.0, 0.1, 90.0, "°")
+    samples: int = _num(10, 1, 1000)
+    #: median, mean (seed 001 Eq. 3), ema (what seed 001 tabulates), kalman.
+    filter: Literal["median", "mean", "ema", "kalman"] = "median"
+    ema_alpha: float = _num(5.0 / 14.0, 0.01, 1.0)
+    #: Stations to sweep from, [x, y] metres in the local frame (x east, y north from the
+    #: start position). The robot drives between them, obstacle-aware.
+    stations: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+    #: Where the robot faces at each station: [x, y] of the scene's centre; None keeps the
+    #: heading it arrives with.
+    face: tuple[float, float] | None = None
+    #: Spin and calibrate the compass at start when no calibration is stored.
+    calibrate_compass: Literal["if-missing", "never"] = "if-missing"
+    drive_speed: float = _num(0.5, 0.05, 1.0)
+    turn_speed: float = _num(0.35, 0.05, 1.0)
+
+
+@dataclass(frozen=True)
+class MotionSection:
+    """The camera's motion gate (seed 001 §2.2.3)."""
+
+    enabled: bool = True
+    frames_per_s: float = _num(10.0, 0.5, 60.0, "Hz")
+    pause_after_frames: int = _num(2, 1, 100)
+    resume_after_s: float = _num(1.0, 0.0, 60.0, "s")
+    threshold: int = _num(25, 1, 254)
+    min_area_px: int = _num(150, 1, 1_000_000, "px")
+    #: What the sweep does while the camera gives no frames.
+    on_camera_failure: Literal["pause", "continue"] = "pause"
+
+
+@dataclass(frozen=True)
+class StreamSection:
+    """The live Foxglove WebSocket stream."""
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = _num(8765, 0, 65535)
+    #: Binding anything but loopback needs this, and logs a warning.
+    allow_remote: bool = False
+    camera_hz: float = _num(2.0, 0.1, 30.0, "Hz")
+
+
+@dataclass(frozen=True)
 class EmulationSection:
     """Only for `hardware = "emulated"`: faults to inject, and the noise seed."""
 
@@ -259,6 +316,9 @@ class Config:
     ultrasonic: UltrasonicSection = field(default_factory=UltrasonicSection)
     gps: GpsSection = field(default_factory=GpsSection)
     camera: CameraSection = field(default_factory=CameraSection)
+    sweep: SweepSection = field(default_factory=SweepSection)
+    motion: MotionSection = field(default_factory=MotionSection)
+    stream: StreamSection = field(default_factory=StreamSection)
     emulation: EmulationSection = field(default_factory=EmulationSection)
 
     @property
@@ -351,6 +411,20 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
         # Only `T | None` appears: TOML has no null, so absence already means None.
         inner = next(a for a in args if a is not type(None))
         return _value(inner, value, file, key, meta)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] is not str:
+        # A list of [x, y] pairs (stations).
+        if not isinstance(value, list) or not all(
+            isinstance(v, list) and len(v) == 2 and all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
+            for v in value
+        ):
+            raise ConfigError(file, key, f"expected a list of [x, y] pairs in metres, got {value!r}")
+        if not value:
+            raise ConfigError(file, key, "expected at least one [x, y] station")
+        return tuple((float(a), float(b)) for a, b in value)
+    if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
+        if not isinstance(value, list) or len(value) != 2 or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value):
+            raise ConfigError(file, key, f"expected [x, y] in metres, got {value!r}")
+        return (float(value[0]), float(value[1]))
     if origin is tuple:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise ConfigError(file, key, f"expected a list of strings, got {value!r}")
@@ -434,6 +508,21 @@ def _check_consistency(config: Config, file: str) -> None:
             raise ConfigError(
                 file, f"{name}.pin", 'expected a GPIO number with servos.backend = "gpio"'
             )
+    sw = config.sweep
+    for axis_name in ("pan", "tilt"):
+        lo, hi = getattr(sw, f"{axis_name}_from_deg"), getattr(sw, f"{axis_name}_to_deg")
+        limits: ServoAxisSection = getattr(config, axis_name)
+        for name, angle in ((f"sweep.{axis_name}_from_deg", lo), (f"sweep.{axis_name}_to_deg", hi)):
+            if not limits.min_angle_deg <= angle <= limits.max_angle_deg:
+                raise ConfigError(
+                    file,
+                    name,
+                    f"{angle:g}° is outside the {axis_name} servo's limits {limits.min_angle_deg:g}..{limits.max_angle_deg:g}°",
+                )
+    if config.stream.host not in ("127.0.0.1", "localhost", "::1") and not config.stream.allow_remote:
+        raise ConfigError(
+            file, "stream.host", f"{config.stream.host!r} is not loopback; set stream.allow_remote = true to expose the stream"
+        )
     us = config.ultrasonic
     for side in ("front", "left", "right"):
         stop = getattr(us, f"stop_{side}_m")
@@ -500,5 +589,7 @@ def _toml_scalar(value: Any, meta: typing.Mapping[str, Any]) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_scalar(v, {}) for v in value) + "]"
+    if isinstance(value, list):
         return "[" + ", ".join(_toml_scalar(v, {}) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} as TOML")  # pragma: no cover

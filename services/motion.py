@@ -116,6 +116,14 @@ class MotionGate:
     #: Completed pauses as (start, end) times, and the start of the current one.
     pauses: list[tuple[float, float]] = field(default_factory=list)
     _pause_started_s: float | None = None
+    #: Time of the latest frame that showed no motion.
+    last_still_s: float = -1e9
+    #: Counts motion pauses; with ``motion_since_s`` the sweep finds the samples to drop:
+    #: the scene was last known still at ``motion_since_s``, before the run of moving frames
+    #: that caused the latest pause.
+    pause_serial: int = 0
+    motion_since_s: float = -1e9
+    _still_before_run_s: float = -1e9
 
     @property
     def motion_pause_active(self) -> bool:
@@ -133,10 +141,13 @@ class MotionGate:
         result = self.detector.detect(image)
         self.last_boxes = result.boxes
         if result.moving:
+            if self._moving_frames == 0:
+                self._still_before_run_s = self.last_still_s
             self._moving_frames += 1
             self._last_motion_s = now_s
         else:
             self._moving_frames = 0
+            self.last_still_s = now_s
         if self.state is GateState.UNKNOWN:
             # The first frames after (re)start: a fresh background, and wait for stillness.
             # Warming up is not a motion pause: not recorded in ``pauses``.
@@ -169,6 +180,8 @@ class MotionGate:
     def _set(self, state: GateState, now_s: float, *, motion: bool = False) -> None:
         if state is GateState.PAUSED and motion and self._pause_started_s is None:
             self._pause_started_s = now_s
+            self.pause_serial += 1
+            self.motion_since_s = self._still_before_run_s
         if state is self.state:
             return
         if state is GateState.OPEN and self._pause_started_s is not None:

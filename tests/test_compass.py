@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -18,6 +20,7 @@ from drivers.compass import (
 from drivers.emulated.compass import HMC5883LEmulator, QMC5883LEmulator
 from drivers.emulated.smbus import EmulatedSMBus
 from drivers.errors import SensorNotFound
+from services.export import atomic_write
 
 EARTH_UT = 22.0  # horizontal component
 HARD_IRON_UT = (30.0, -18.0)  # 30 µT and more: larger than the Earth's field itself
@@ -135,7 +138,7 @@ def test_declination_and_heading_convention() -> None:
 def test_calibration_round_trips_through_a_file(tmp_path: Path) -> None:
     calibration = CompassCalibration(1.5, -2.5, 1.01, 0.99)
     path = tmp_path / "state" / "compass.json"
-    calibration.save(path)
+    atomic_write(path, json.dumps(asdict(calibration)).encode())
     assert CompassCalibration.load(path) == calibration
 
 

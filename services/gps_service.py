@@ -1,0 +1,65 @@
+"""The GPS service: fixes from the receiver, and the anchor of the local frame.
+
+The first valid fix (or a configured origin) anchors the local frame: the anchor is the
+geodetic position of the local origin (the robot's start position), found by stepping back
+from the fix by the robot's local position at the time of the fix. Without a fix the
+outputs stay in local coordinates and say so; never 0, 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import numpy as np
+
+from drivers.errors import SensorError
+from drivers.gps import GpsFix, GpsReceiver
+from services.geo import GeoAnchor, enu_to_geodetic
+from services.pose import PoseService
+from services.workers import DeviceWorker
+
+log = logging.getLogger("robotd.gps")
+
+
+class GpsService:
+    def __init__(self, receiver: GpsReceiver | None, worker: DeviceWorker, pose: PoseService, *, origin: GeoAnchor | None = None, poll_s: float = 0.1) -> None:
+        self.receiver = receiver
+        self.worker = worker
+        self.pose = pose
+        self.anchor = origin
+        self.anchor_source = "configured origin" if origin else ""
+        self.fixes: list[GpsFix] = []
+        self.poll_s = poll_s
+
+    @property
+    def has_fix(self) -> bool:
+        return bool(self.fixes)
+
+    def _anchor_from(self, fix: GpsFix) -> GeoAnchor:
+        here = self.pose.latest()
+        lat, lon, alt = enu_to_geodetic(
+            GeoAnchor(fix.latitude_deg, fix.longitude_deg, fix.altitude_m or 0.0), np.array([[-here.x_m, -here.y_m, 0.0]])
+        )
+        return GeoAnchor(float(lat[0]), float(lon[0]), float(alt[0]))
+
+    async def run(self) -> None:
+        if self.receiver is None:
+            return
+        receiver = self.receiver
+        while True:
+            try:
+                fixes = await self.worker.call(receiver.poll)
+            except SensorError as exc:
+                log.warning("gps read failed error=%s", exc)
+                fixes = []
+            except OSError as exc:
+                log.error("gps port failed error=%s", exc)
+                return
+            for fix in fixes:
+                self.fixes.append(fix)
+                if self.anchor is None:
+                    self.anchor = self._anchor_from(fix)
+                    self.anchor_source = "first fix"
+                    log.info("gps anchor lat=%.7f lon=%.7f sats=%s hdop=%s", self.anchor.latitude_deg, self.anchor.longitude_deg, fix.satellites, fix.hdop)
+            await asyncio.sleep(self.poll_s)

@@ -1,0 +1,92 @@
+"""The pose service: wheel ticks every 20 ms, the compass every 100 ms, a pose history.
+
+The local frame: origin at the robot's start position, x east, y north. The start yaw
+comes from the first good compass reading, so "east" is the compass's east (true east
+when the declination is configured).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+
+from drivers.compass import Compass
+from drivers.encoder import WheelEncoder
+from drivers.errors import SensorError
+from services.odometry import DiffDriveOdometry, Pose, PoseEstimator, PoseHistory
+from services.workers import DeviceWorker
+
+log = logging.getLogger("robotd.pose")
+
+
+class PoseService:
+    def __init__(
+        self,
+        left: WheelEncoder | None,
+        right: WheelEncoder | None,
+        compass: Compass | None,
+        i2c: DeviceWorker,
+        *,
+        metres_per_tick: float,
+        track_width_m: float,
+        wheel_period_s: float = 0.02,
+        compass_period_s: float = 0.1,
+    ) -> None:
+        self.left, self.right, self.compass, self.i2c = left, right, compass, i2c
+        self.estimator = PoseEstimator(DiffDriveOdometry(metres_per_tick, track_width_m))
+        self.history = PoseHistory()
+        self.wheel_period_s = wheel_period_s
+        self.compass_period_s = compass_period_s
+        self.compass_errors = 0
+        self.compass_overflows = 0
+        self.ready = asyncio.Event()
+        self.last_update_s = 0.0
+
+    def _now_ns(self) -> int:
+        return int(asyncio.get_running_loop().time() * 1e9)
+
+    async def read_compass_once(self) -> None:
+        if self.compass is None:
+            if self.estimator.yaw_rad is None:
+                self.estimator.yaw_rad = 0.0
+            return
+        compass = self.compass
+        try:
+            heading = await self.i2c.call(compass.read_heading, 1)
+        except SensorError as exc:
+            self.compass_errors += 1
+            log.warning("compass read failed error=%s", exc)
+            return
+        if heading is None:
+            self.compass_overflows += 1
+            log.warning("compass overflow: heading skipped")
+            return
+        self.estimator.compass(math.radians(90.0 - heading), self._now_ns())
+
+    def update_wheels(self) -> Pose:
+        if self.left is not None and self.right is not None:
+            self.estimator.wheels(self.left.ticks, self.right.ticks)
+        pose = self.estimator.pose(self._now_ns())
+        self.history.append(pose)
+        self.last_update_s = asyncio.get_running_loop().time()
+        return pose
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        next_compass = loop.time()
+        while True:
+            if loop.time() >= next_compass:
+                await self.read_compass_once()
+                next_compass += self.compass_period_s
+            if self.estimator.yaw_rad is not None:
+                self.update_wheels()
+                self.ready.set()
+            await asyncio.sleep(self.wheel_period_s)
+
+    def pose_at(self, stamp_ns: int) -> Pose:
+        return self.history.at(stamp_ns)
+
+    def latest(self) -> Pose:
+        pose = self.history.latest()
+        return pose if pose is not None else Pose(0, 0.0, 0.0, self.estimator.yaw_rad or 0.0)
