@@ -24,10 +24,12 @@ def test_default_config_is_the_emulated_robot() -> None:
 def test_effective_config_round_trips_through_toml(tmp_path: Path) -> None:
     path = tmp_path / "robotd.toml"
     path.write_text(
-        '[lidar]\npreset = "max_range"\n[pan]\nmin_angle_deg = -60\n[emulation]\nfaults = ["gps.silent"]\n'
+        '[lidar]\npreset = "max_range"\n[pan]\nmin_angle_deg = -60\n[sweep]\npan_from_deg = -60\n'
+        'stations = [[0, 0], [1.5, -2]]\n[emulation]\nfaults = ["gps.silent"]\n'
     )
     config = load_config(path)
     assert config.pan.min_angle_deg == -60.0
+    assert config.sweep.stations == ((0.0, 0.0), (1.5, -2.0))
     assert config.pan.pin == 12
     again = tmp_path / "again.toml"
     again.write_text(to_toml(config))
