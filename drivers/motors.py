@@ -41,6 +41,9 @@ class DriveBase:
         self._lock = threading.Lock()
         self.left_speed = 0.0
         self.right_speed = 0.0
+        #: Counts commands that set the robot moving: a command shorter than a camera frame
+        #: still shows up as a change of this count.
+        self.moves = 0
 
     def drive(self, left: float, right: float) -> None:
         """Set both sides' speeds, each -1..1."""
@@ -50,6 +53,12 @@ class DriveBase:
         with self._lock:
             self._robot.value = (left, right)
             self.left_speed, self.right_speed = left, right
+            if left or right:
+                self.moves += 1
+
+    @property
+    def is_moving(self) -> bool:
+        return self.left_speed != 0.0 or self.right_speed != 0.0
 
     def stop(self) -> None:
         with self._lock:

@@ -35,7 +35,9 @@ class CalibrationError(RuntimeError):
 class CalibrationSpin:
     """One calibration: :meth:`start`, then :meth:`sample` until it says done, :meth:`finish`."""
 
-    def __init__(self, robot: Robot, *, turns: float = 1.25, speed: float = 0.4, timeout_s: float = 60.0) -> None:
+    def __init__(
+        self, robot: Robot, *, turns: float = 1.25, speed: float = 0.4, timeout_s: float = 60.0
+    ) -> None:
         if robot.compass is None:
             raise CalibrationError(f"no compass: {robot.problems.get('compass')}")
         if robot.drive is None:
@@ -95,7 +97,12 @@ class CalibrationSpin:
 
 
 def calibrate_compass(
-    robot: Robot, *, turns: float = 1.25, speed: float = 0.4, timeout_s: float = 60.0, sample_interval_s: float = 0.05
+    robot: Robot,
+    *,
+    turns: float = 1.25,
+    speed: float = 0.4,
+    timeout_s: float = 60.0,
+    sample_interval_s: float = 0.05,
 ) -> tuple[CompassCalibration, Path, int]:
     """Blocking: spin, fit and save; returns the calibration, where it went, and readings used."""
     spin = CalibrationSpin(robot, turns=turns, speed=speed, timeout_s=timeout_s)
@@ -110,7 +117,9 @@ def calibrate_compass(
     return calibration, path, len(spin.samples)
 
 
-async def calibrate_compass_async(robot: Robot, *, turns: float = 1.25, speed: float = 0.4, sample_interval_s: float = 0.05) -> CompassCalibration:
+async def calibrate_compass_async(
+    robot: Robot, *, turns: float = 1.25, speed: float = 0.4, sample_interval_s: float = 0.05
+) -> CompassCalibration:
     """The same spin inside the daemon, sampling between asyncio sleeps."""
     spin = CalibrationSpin(robot, turns=turns, speed=speed)
     spin.start()

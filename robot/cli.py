@@ -11,6 +11,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from robot.config import FAULTS, Config, ConfigError, load_config, to_toml
 
@@ -48,6 +49,39 @@ def _parser() -> argparse.ArgumentParser:
         metavar="FAULT",
         help="emulated robot only: inject a fault (repeatable): " + ", ".join(FAULTS),
     )
+
+    run = commands.add_parser(
+        "run", help="the daemon: sweep the configured stations, stream, write outputs"
+    )
+    run.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output directory (default: the state directory's session-<time>)",
+    )
+    run.add_argument(
+        "--once", action="store_true", help="exit after the mission instead of idling until stopped"
+    )
+
+    sim = commands.add_parser(
+        "sim", help="run the daemon against the simulated robot in a simulated world"
+    )
+    sim.add_argument("--scenario", default="room", choices=["room", "trees", "hall", "yard"])
+    sim.add_argument(
+        "--out", metavar="DIR", help="output directory (default: ./robotd-out/<scenario>-<time>/)"
+    )
+    sim.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace simulated time to the wall clock, for watching live",
+    )
+    sim.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="noise seed; the same seed gives the same cloud, bit for bit",
+    )
+    sim.add_argument("--short", action="store_true", help="coarse sweep pattern (what CI runs)")
+    sim.add_argument("--no-stream", action="store_true", help="do not start the live stream")
 
     config = commands.add_parser("config", help="show or validate configuration")
     config_commands = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -106,6 +140,22 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"{args.file}: OK")
         return EXIT_OK
     config = _load(args)
+    if args.command == "sim":
+        from pathlib import Path
+
+        from robot.sim.run import run_sim
+
+        summary = run_sim(
+            config,
+            args.scenario,
+            out_dir=Path(args.out) if args.out else None,
+            realtime=args.realtime,
+            seed=args.seed,
+            short=args.short,
+            stream=not args.no_stream,
+        )
+        print(_summary_text(summary))
+        return EXIT_OK
     from robot.hardware import build_robot
 
     robot = build_robot(config)
@@ -116,6 +166,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             rows = run_checks(robot)
             print(render(rows))
             return EXIT_FAILED if check_failed(rows) else EXIT_OK
+        if args.command == "run":
+            return _run_daemon(config, robot, args)
         if args.command == "calibrate":
             from robot.calibrate import CalibrationError, calibrate_compass
 
@@ -135,6 +187,45 @@ def _dispatch(args: argparse.Namespace) -> int:
     finally:
         robot.close()
     raise AssertionError(f"unhandled command {args.command}")  # pragma: no cover
+
+
+def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:
+    import asyncio
+    import datetime as dt
+    from pathlib import Path
+
+    from robot.daemon import Daemon
+    from robot.hardware import state_directory
+
+    out = (
+        Path(args.out)
+        if args.out
+        else state_directory(config) / f"session-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    )
+    daemon = Daemon(config, robot, out)
+    result = asyncio.run(daemon.run(once=args.once))
+    good = sum(p.ok for p in result.points)
+    print(f"{good} points, {len(result.points) - good} failed steps, outputs in {out}")
+    return EXIT_OK
+
+
+def _summary_text(summary: dict[str, Any]) -> str:
+    rms = summary["cloud_rms_to_true_surfaces_m"]["under_5_m"]
+    lines = [
+        f"scenario {summary['scenario']}: {summary['points']} points, {summary['steps_failed']} failed steps, "
+        f"{len(summary['pauses'])} motion pause(s), {summary['sim_time_s']:.0f} s simulated in {summary['wall_time_s']:.1f} s",
+        f"cloud RMS to true surfaces (ranges < 5 m): {rms * 100:.2f} cm"
+        if rms is not None
+        else "cloud: no points under 5 m",
+    ]
+    for s in summary["stations"]:
+        lines.append(
+            f"station {s['station']}: pose error {s['position_error_m'] * 100:.1f} cm, {s['yaw_error_deg']:.2f}°"
+        )
+    lines.append(
+        f"points taken while the person moved in view: {summary['points_taken_while_person_moved_in_view']}"
+    )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

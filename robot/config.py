@@ -414,15 +414,23 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
     if origin is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] is not str:
         # A list of [x, y] pairs (stations).
         if not isinstance(value, list) or not all(
-            isinstance(v, list) and len(v) == 2 and all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
+            isinstance(v, list)
+            and len(v) == 2
+            and all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
             for v in value
         ):
-            raise ConfigError(file, key, f"expected a list of [x, y] pairs in metres, got {value!r}")
+            raise ConfigError(
+                file, key, f"expected a list of [x, y] pairs in metres, got {value!r}"
+            )
         if not value:
             raise ConfigError(file, key, "expected at least one [x, y] station")
         return tuple((float(a), float(b)) for a, b in value)
     if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
-        if not isinstance(value, list) or len(value) != 2 or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value):
+        if (
+            not isinstance(value, list)
+            or len(value) != 2
+            or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
+        ):
             raise ConfigError(file, key, f"expected [x, y] in metres, got {value!r}")
         return (float(value[0]), float(value[1]))
     if origin is tuple:
@@ -519,9 +527,14 @@ def _check_consistency(config: Config, file: str) -> None:
                     name,
                     f"{angle:g}° is outside the {axis_name} servo's limits {limits.min_angle_deg:g}..{limits.max_angle_deg:g}°",
                 )
-    if config.stream.host not in ("127.0.0.1", "localhost", "::1") and not config.stream.allow_remote:
+    if (
+        config.stream.host not in ("127.0.0.1", "localhost", "::1")
+        and not config.stream.allow_remote
+    ):
         raise ConfigError(
-            file, "stream.host", f"{config.stream.host!r} is not loopback; set stream.allow_remote = true to expose the stream"
+            file,
+            "stream.host",
+            f"{config.stream.host!r} is not loopback; set stream.allow_remote = true to expose the stream",
         )
     us = config.ultrasonic
     for side in ("front", "left", "right"):

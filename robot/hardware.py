@@ -82,12 +82,15 @@ class Robot:
         self._closers.clear()
 
 
-def build_robot(config: Config, *, sim: Any = None, timing: Timing = SYSTEM) -> Robot:
+def build_robot(
+    config: Config, *, sim: Any = None, timing: Timing = SYSTEM, inline: bool = False
+) -> Robot:
     """Open every configured part. Never raises for a missing or broken part.
 
     With ``hardware = "emulated"`` the parts are the emulators of ``sim`` (a
     :class:`robot.sim.robot.SimRobot`); without one, the ``room`` scenario on the wall
-    clock with a thread moving the body.
+    clock with a thread moving the body. ``inline``: the simulator calls drivers on the
+    event loop, so the GPS port is opened non-blocking.
     """
     robot = Robot(config, timing=timing)
     pin_factory: Any = None
@@ -119,7 +122,11 @@ def build_robot(config: Config, *, sim: Any = None, timing: Timing = SYSTEM) -> 
     if pin_factory is not None or config.emulated:
         _build_gpio_parts(robot, config, pin_factory)
     if config.gps.enabled:
-        _attempt(robot, "gps", lambda: _open_gps(robot, gps_port))
+        _attempt(
+            robot,
+            "gps",
+            lambda: _open_gps(robot, gps_port, 0.0 if inline else config.gps.read_timeout_s),
+        )
     if config.camera.enabled:
         cam = Camera(
             camera_opener, shape=(config.camera.height, config.camera.width), timing=timing
@@ -202,10 +209,10 @@ def _build_i2c_parts(robot: Robot, config: Config) -> None:
         )
         if controller is not None:
             robot.pan = PanTiltServo.on_pca9685(
-                "pan", controller, config.pan.channel, *_servo(config.pan)
+                "pan", controller, config.pan.channel, *_servo(config.pan), timing=robot.timing
             )
             robot.tilt = PanTiltServo.on_pca9685(
-                "tilt", controller, config.tilt.channel, *_servo(config.tilt)
+                "tilt", controller, config.tilt.channel, *_servo(config.tilt), timing=robot.timing
             )
             robot._closers.append(robot.pan.close)
             robot._closers.append(robot.tilt.close)
@@ -224,7 +231,12 @@ def _build_gpio_parts(robot: Robot, config: Config, pin_factory: Any) -> None:
             axis: ServoAxisSection = getattr(config, name)
             assert axis.pin is not None  # config validation guarantees it for gpio
             build = partial(
-                PanTiltServo.on_gpio, name, axis.pin, *_servo(axis), pin_factory=pin_factory
+                PanTiltServo.on_gpio,
+                name,
+                axis.pin,
+                *_servo(axis),
+                pin_factory=pin_factory,
+                timing=robot.timing,
             )
             servo = _attempt(robot, name, build)
             if servo is not None:
@@ -288,10 +300,10 @@ def _build_gpio_parts(robot: Robot, config: Config, pin_factory: Any) -> None:
         robot._closers.append(robot.drive.stop)
 
 
-def _open_gps(robot: Robot, port: str) -> None:
+def _open_gps(robot: Robot, port: str, timeout_s: float) -> None:
     import serial
 
     config = robot.config.gps
-    handle = serial.Serial(port, config.baud, timeout=config.read_timeout_s, exclusive=True)
+    handle = serial.Serial(port, config.baud, timeout=timeout_s, exclusive=True)
     robot.gps = GpsReceiver(handle)
     robot._closers.append(robot.gps.close)

@@ -63,7 +63,17 @@ def ply_bytes(xyz: Any, rgb: Any, station: Any) -> bytes:
     p = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     c = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
     s = np.asarray(station, dtype=np.uint8).reshape(-1)
-    record = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("station", "u1")])
+    record = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("station", "u1"),
+        ]
+    )
     table = np.empty(len(p), dtype=record)
     table["x"], table["y"], table["z"] = p[:, 0], p[:, 1], p[:, 2]
     table["red"], table["green"], table["blue"] = c[:, 0], c[:, 1], c[:, 2]
@@ -81,8 +91,20 @@ def read_ply(data: bytes) -> Array:
     """Parse what :func:`ply_bytes` writes (structured array with x y z red green blue station)."""
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode("ascii")
-    count = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
-    record = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("station", "u1")])
+    count = int(
+        next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex"))
+    )
+    record = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("station", "u1"),
+        ]
+    )
     return np.frombuffer(data[end:], dtype=record, count=count)
 
 
@@ -112,7 +134,9 @@ def path_csv(path: Sequence[tuple[float, float, float, float]], anchor: GeoAncho
             out.write(f"{t:.3f},{x:.4f},{y:.4f},{np.degrees(yaw):.3f}\n")
     else:
         enu = np.array([[x, y, 0.0] for _, x, y, _ in path]) if path else np.zeros((0, 3))
-        lat, lon, _ = enu_to_geodetic(anchor, enu) if len(enu) else (np.zeros(0), np.zeros(0), np.zeros(0))
+        lat, lon, _ = (
+            enu_to_geodetic(anchor, enu) if len(enu) else (np.zeros(0), np.zeros(0), np.zeros(0))
+        )
         out.write("t_s,x_m,y_m,yaw_deg,latitude_deg,longitude_deg\n")
         for (t, x, y, yaw), la, lo in zip(path, lat, lon, strict=True):
             out.write(f"{t:.3f},{x:.4f},{y:.4f},{np.degrees(yaw):.3f},{la:.8f},{lo:.8f}\n")
@@ -120,7 +144,9 @@ def path_csv(path: Sequence[tuple[float, float, float, float]], anchor: GeoAncho
 
 
 def path_geojson(
-    path: Sequence[tuple[float, float, float, float]], stations: Sequence[tuple[float, float]], anchor: GeoAnchor
+    path: Sequence[tuple[float, float, float, float]],
+    stations: Sequence[tuple[float, float]],
+    anchor: GeoAnchor,
 ) -> bytes:
     def coords(points: Sequence[tuple[float, float]]) -> list[list[float]]:
         if not points:
@@ -129,10 +155,23 @@ def path_geojson(
         return [[round(float(b), 8), round(float(a), 8)] for a, b in zip(lat, lon, strict=True)]
 
     features: list[dict[str, Any]] = [
-        {"type": "Feature", "properties": {"name": "path"}, "geometry": {"type": "LineString", "coordinates": coords([(x, y) for _, x, y, _ in path])}},
+        {
+            "type": "Feature",
+            "properties": {"name": "path"},
+            "geometry": {
+                "type": "LineString",
+                "coordinates": coords([(x, y) for _, x, y, _ in path]),
+            },
+        },
     ]
     for index, position in enumerate(coords(list(stations)), start=1):
-        features.append({"type": "Feature", "properties": {"name": f"station {index}"}, "geometry": {"type": "Point", "coordinates": position}})
+        features.append(
+            {
+                "type": "Feature",
+                "properties": {"name": f"station {index}"},
+                "geometry": {"type": "Point", "coordinates": position},
+            }
+        )
     return json.dumps({"type": "FeatureCollection", "features": features}, indent=1).encode("utf-8")
 
 
@@ -159,7 +198,9 @@ def _render(points: Array, colours: Array, route: Array, size: int, *, view: str
     image = np.full((size, size, 3), 255, np.uint8)
     yaw, pitch = np.radians(-35.0), np.radians(55.0)
     rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-    rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+    rx = np.array(
+        [[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]]
+    )
     rotation = rx @ rz
 
     def project(q: Array) -> Array:

@@ -23,7 +23,15 @@ log = logging.getLogger("robotd.gps")
 
 
 class GpsService:
-    def __init__(self, receiver: GpsReceiver | None, worker: DeviceWorker, pose: PoseService, *, origin: GeoAnchor | None = None, poll_s: float = 0.1) -> None:
+    def __init__(
+        self,
+        receiver: GpsReceiver | None,
+        worker: DeviceWorker,
+        pose: PoseService,
+        *,
+        origin: GeoAnchor | None = None,
+        poll_s: float = 0.1,
+    ) -> None:
         self.receiver = receiver
         self.worker = worker
         self.pose = pose
@@ -39,7 +47,8 @@ class GpsService:
     def _anchor_from(self, fix: GpsFix) -> GeoAnchor:
         here = self.pose.latest()
         lat, lon, alt = enu_to_geodetic(
-            GeoAnchor(fix.latitude_deg, fix.longitude_deg, fix.altitude_m or 0.0), np.array([[-here.x_m, -here.y_m, 0.0]])
+            GeoAnchor(fix.latitude_deg, fix.longitude_deg, fix.altitude_m or 0.0),
+            np.array([[-here.x_m, -here.y_m, 0.0]]),
         )
         return GeoAnchor(float(lat[0]), float(lon[0]), float(alt[0]))
 
@@ -61,5 +70,11 @@ class GpsService:
                 if self.anchor is None:
                     self.anchor = self._anchor_from(fix)
                     self.anchor_source = "first fix"
-                    log.info("gps anchor lat=%.7f lon=%.7f sats=%s hdop=%s", self.anchor.latitude_deg, self.anchor.longitude_deg, fix.satellites, fix.hdop)
+                    log.info(
+                        "gps anchor lat=%.7f lon=%.7f sats=%s hdop=%s",
+                        self.anchor.latitude_deg,
+                        self.anchor.longitude_deg,
+                        fix.satellites,
+                        fix.hdop,
+                    )
             await asyncio.sleep(self.poll_s)

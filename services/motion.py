@@ -14,6 +14,11 @@ and the scene still, the background is refreshed every ``background_refresh_s``,
 light changes do not read as motion; it is never refreshed while something moves, so a
 person who stops in view is not absorbed into the background until the scene has settled.
 
+When the robot itself drives or turns, every frame differs from the background although
+nothing in the scene moves: the daemon tells the gate (:meth:`MotionGate.camera_moved`),
+which closes without counting a motion pause and takes a new background once the robot
+stands still again.
+
 A camera that fails puts the gate in an explicit UNKNOWN state; the ``on_unknown`` policy
 says whether the sweep then pauses (safe: no sample is taken unseen) or continues.
 """
@@ -124,6 +129,8 @@ class MotionGate:
     pause_serial: int = 0
     motion_since_s: float = -1e9
     _still_before_run_s: float = -1e9
+    _rewarm: bool = False
+    _candidate: bool = False
 
     @property
     def motion_pause_active(self) -> bool:
@@ -148,8 +155,15 @@ class MotionGate:
         else:
             self._moving_frames = 0
             self.last_still_s = now_s
-        if self.state is GateState.UNKNOWN:
-            # The first frames after (re)start: a fresh background, and wait for stillness.
+        if self.state is GateState.UNKNOWN or self._rewarm:
+            # The first frames after (re)start, or after the camera itself moved: each frame
+            # is the candidate background until two in a row agree (a robot rocks a moment
+            # after it stops); then the wait for stillness starts.
+            if self._rewarm and self._candidate and not result.moving:
+                self._rewarm = False
+            else:
+                self._rewarm = True
+            self._candidate = True
             # Warming up is not a motion pause: not recorded in ``pauses``.
             self.detector.set_background(image)
             self._last_refresh_s = now_s
@@ -169,6 +183,17 @@ class MotionGate:
         ):
             self.detector.set_background(image)
             self._last_refresh_s = now_s
+        return self.state
+
+    def camera_moved(self, now_s: float) -> GateState:
+        """The camera itself moved (the robot drove or turned): the background no longer
+        matches the view. The gate closes without counting a motion pause, and the first
+        frame after the robot stops becomes the new background."""
+        self._moving_frames = 0
+        self._rewarm = True
+        self._candidate = False
+        self._last_frame_s = now_s
+        self._set(GateState.PAUSED, now_s, motion=False)
         return self.state
 
     def no_frame(self, now_s: float) -> GateState:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 
 from drivers.camera import Camera
 from drivers.errors import SensorError
@@ -16,10 +17,20 @@ log = logging.getLogger("robotd.motion")
 class MotionGateService:
     """``gate`` is None when the camera is disabled: the sweep then never pauses."""
 
-    def __init__(self, camera: Camera | None, gate: MotionGate | None, worker: DeviceWorker, *, frames_per_s: float) -> None:
+    def __init__(
+        self,
+        camera: Camera | None,
+        gate: MotionGate | None,
+        worker: DeviceWorker,
+        *,
+        frames_per_s: float,
+        robot_moving: Callable[[], bool] = lambda: False,
+    ) -> None:
         self.camera = camera
         self.gate = gate if camera is not None else None
         self.worker = worker
+        #: True while the drive moves the robot (and so the camera).
+        self.robot_moving = robot_moving
         self.period_s = 1.0 / frames_per_s
         self.changed = asyncio.Event()
         self.frames = 0
@@ -47,7 +58,9 @@ class MotionGateService:
             except SensorError as exc:
                 log.warning("camera read failed error=%s", exc)
                 frame = None
-            if frame is None:
+            if self.robot_moving():
+                gate.camera_moved(now)
+            elif frame is None:
                 gate.no_frame(now)
             else:
                 self.frames += 1

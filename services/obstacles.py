@@ -85,6 +85,11 @@ class ObstacleGuard:
         self._moving.set()
         return None
 
+    @property
+    def moving(self) -> bool:
+        """True while a drive command other than stop is in force."""
+        return self._command != (0.0, 0.0)
+
     def stop(self) -> None:
         self._command = (0.0, 0.0)
         self._moving.clear()
@@ -99,7 +104,11 @@ class ObstacleGuard:
                 if not self._moving.is_set():
                     break
                 distance = await self.check(side)
-                if distance is not None and distance < self.thresholds_m.get(side, 0.0) and self._moving.is_set():
+                if (
+                    distance is not None
+                    and distance < self.thresholds_m.get(side, 0.0)
+                    and self._moving.is_set()
+                ):
                     self.blocked = Blocked(side, distance)
                     self.stops += 1
                     self.stop()

@@ -8,7 +8,10 @@ size bends every straight line.
 The compass has no drift but is noisy and disturbed near steel and motors. The fusion is a
 complementary filter on the yaw: wheel yaw carries every change, and each compass reading
 pulls the estimate toward itself by ``dt / τ`` (τ = ``compass_time_constant_s``), so the
-compass corrects long-term drift while a fast turn is carried by the wheels.
+compass corrects long-term drift while a fast turn is carried by the wheels. Standing still
+the wheels say nothing about the yaw, and a coarse encoder (20 slots: one tick of one wheel
+is 4° of yaw on the default robot) leaves the last turn a few degrees off, so τ drops to
+``stationary_time_constant_s`` and the compass takes over within a second.
 
 :class:`PoseHistory` keeps timestamped poses and interpolates between them, so each point
 uses the robot's pose at the time its samples were taken.
@@ -72,12 +75,16 @@ class PoseEstimator:
         odometry: DiffDriveOdometry,
         *,
         compass_time_constant_s: float = 2.0,
+        stationary_time_constant_s: float = 0.3,
         x_m: float = 0.0,
         y_m: float = 0.0,
         yaw_rad: float | None = None,
     ) -> None:
         self.odometry = odometry
         self.tau_s = compass_time_constant_s
+        self.stationary_tau_s = stationary_time_constant_s
+        #: True while the last wheel update saw no tick: the wheels say nothing about yaw.
+        self.stationary = True
         self.x_m, self.y_m = x_m, y_m
         #: None until the first compass reading (or a given start yaw) sets it.
         self.yaw_rad = yaw_rad
@@ -85,6 +92,7 @@ class PoseEstimator:
 
     def wheels(self, left_ticks: int, right_ticks: int) -> None:
         distance, turn = self.odometry.step(left_ticks, right_ticks)
+        self.stationary = distance == 0.0 and turn == 0.0
         yaw = self.yaw_rad or 0.0
         mid = yaw + turn / 2.0
         self.x_m += distance * math.cos(mid)
@@ -99,7 +107,10 @@ class PoseEstimator:
             return
         dt = 0.0 if self._last_compass_ns is None else (stamp_ns - self._last_compass_ns) / 1e9
         self._last_compass_ns = stamp_ns
-        weight = min(1.0, max(0.0, dt) / self.tau_s)
+        # Standing still, the wheels carry no heading information (and a coarse encoder
+        # leaves its last turn a few degrees off): the compass takes over quickly.
+        tau = self.stationary_tau_s if self.stationary else self.tau_s
+        weight = min(1.0, max(0.0, dt) / tau)
         self.yaw_rad = wrap(self.yaw_rad + weight * wrap(yaw_rad - self.yaw_rad))
 
     def pose(self, stamp_ns: int) -> Pose:

@@ -28,7 +28,11 @@ class DeviceWorker:
         self.name = name
         self.inline = inline
         self.timeout_s = timeout_s
-        self._executor = None if inline else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"robotd-{name}")
+        self._executor = (
+            None
+            if inline
+            else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"robotd-{name}")
+        )
         self.calls = 0
         self.busy = False
         #: time.monotonic() when the last call returned (or raised).
@@ -45,7 +49,10 @@ class DeviceWorker:
             try:
                 return await asyncio.wait_for(future, self.timeout_s)
             except TimeoutError:
-                raise SensorTimeout(f"{self.name} worker: call did not return within {self.timeout_s:g} s", part=self.name) from None
+                raise SensorTimeout(
+                    f"{self.name} worker: call did not return within {self.timeout_s:g} s",
+                    part=self.name,
+                ) from None
         finally:
             self.busy = False
             self.last_progress_s = time.monotonic()

@@ -216,6 +216,7 @@ class SimRobot:
         )
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self.person_pixels: list[tuple[float, int]] = []
 
     # ---------------------------------------------------------------- what sensors see
 
@@ -306,12 +307,16 @@ class SimRobot:
                 origins, rays, where[0], where[1], walker.radius, 0.0, walker.height
             )
             visible = np.isfinite(person) & (person < static)
+            area = 0
             if visible.any():
                 d = np.where(visible, person, np.inf)
                 top = horizon - focal * (walker.height - up) / d
                 bottom = horizon + focal * up / d
                 figure = (rows >= top[None, :]) & (rows <= bottom[None, :]) & visible[None, :]
                 image = np.where(figure, 35.0, image)
+                area = int(figure.sum())
+            #: (time, pixels of the person in the frame): the ground truth of "in view".
+            self.person_pixels.append((t, area))
         noise = np.random.default_rng(sequence).integers(-3, 4, size=image.shape)
         grey = np.clip(image + noise, 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)

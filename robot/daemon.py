@@ -1,0 +1,422 @@
+"""The daemon: one asyncio TaskGroup of named services around the mission.
+
+Services (each a task): ``pose`` (encoders and compass), ``motion`` (camera frames into the
+motion gate), ``obstacles`` (ultrasonics while driving), ``gps`` (fixes, the frame's
+anchor), ``publish`` (pose, status and camera to the live stream), and ``mission``: calibrate
+the compass if no calibration is stored, then for each station drive there (obstacle-aware),
+face the scene, sweep, and write the outputs. Blocking I/O runs in one worker per bus
+(:mod:`services.workers`), inline in the simulator.
+
+Shutdown (SIGTERM, SIGINT, or the mission done with ``once``): the mission is cancelled,
+the drive stopped, the servos released, the outputs written atomically, the stream closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import SensorError
+from robot.config import Config
+from robot.hardware import Robot, calibration_path
+from services.export import (
+    atomic_write,
+    cloud_pictures,
+    distance_colours,
+    path_csv,
+    path_geojson,
+    pcd_bytes,
+    ply_bytes,
+)
+from services.filters import make_filter
+from services.geo import GeoAnchor
+from services.geometry import HeadGeometry
+from services.gps_service import GpsService
+from services.messages import SweepPoint
+from services.motion import MotionDetector, MotionGate
+from services.motion_gate import MotionGateService
+from services.obstacles import ObstacleGuard
+from services.pose import PoseService
+from services.sweep import Navigator, SweepPattern, SweepService
+from services.workers import DeviceWorker
+
+log = logging.getLogger("robotd.daemon")
+
+#: Colour scale of the cloud: 0 m blue .. this many metres red.
+COLOUR_RANGE_M = 8.0
+#: Wait at a station before sweeping: five stationary compass time constants.
+HEADING_SETTLE_S = 1.5
+
+
+@dataclass
+class MissionResult:
+    points: list[SweepPoint] = field(default_factory=list)
+    stations_reached: list[bool] = field(default_factory=list)
+    station_poses: list[tuple[float, float, float, float]] = field(default_factory=list)
+    path: list[tuple[float, float, float, float]] = field(default_factory=list)
+    pauses: list[tuple[float, float]] = field(default_factory=list)
+    anchor: GeoAnchor | None = None
+    anchor_source: str = ""
+    outputs: list[str] = field(default_factory=list)
+    calibrated: bool = False
+    interrupted: bool = False
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    stats: dict[str, Any] = field(default_factory=dict)
+    stream_port: int | None = None
+
+
+def head_geometry(config: Config) -> HeadGeometry:
+    h = config.head
+    return HeadGeometry(
+        (h.pan_axis_x_m, h.pan_axis_y_m, h.pan_axis_z_m),
+        (h.tilt_axis_forward_m, h.tilt_axis_up_m),
+        (h.lidar_forward_m, h.lidar_up_m),
+    )
+
+
+class Daemon:
+    """Everything robotd runs, for one robot (real, emulated or simulated)."""
+
+    def __init__(
+        self,
+        config: Config,
+        robot: Robot,
+        out_dir: Path,
+        *,
+        inline: bool = False,
+        stream: bool | None = None,
+    ) -> None:
+        self.config = config
+        self.robot = robot
+        self.out_dir = out_dir
+        self.inline = inline
+        self.stream_enabled = config.stream.enabled if stream is None else stream
+        self.i2c = DeviceWorker("i2c", inline=inline)
+        self.gpio = DeviceWorker("ultrasonic", inline=inline, timeout_s=2.0)
+        self.serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
+        self.camera_worker = DeviceWorker("camera", inline=inline, timeout_s=15.0)
+        enc = config.encoders
+        self.pose = PoseService(
+            robot.left_encoder,
+            robot.right_encoder,
+            robot.compass,
+            self.i2c,
+            metres_per_tick=math.pi * enc.wheel_diameter_m / enc.ticks_per_rev,
+            track_width_m=enc.track_width_m,
+        )
+        us = config.ultrasonic
+        self.guard = ObstacleGuard(
+            robot.drive,
+            robot.ultrasonics,
+            {"front": us.stop_front_m, "left": us.stop_left_m, "right": us.stop_right_m},
+            self.gpio,
+            max_speed=config.motors.max_speed,
+        )
+        m = config.motion
+        gate = (
+            MotionGate(
+                MotionDetector(threshold=m.threshold, min_area_px=m.min_area_px),
+                pause_after_frames=m.pause_after_frames,
+                resume_after_s=m.resume_after_s,
+                on_unknown=m.on_camera_failure,
+            )
+            if m.enabled
+            else None
+        )
+        self.gate = MotionGateService(
+            robot.camera if m.enabled else None,
+            gate,
+            self.camera_worker,
+            frames_per_s=m.frames_per_s,
+            robot_moving=self._robot_moving,
+        )
+        self.gps = GpsService(robot.gps, self.serial, self.pose)
+        sw = config.sweep
+        self.pattern = SweepPattern(
+            sw.pan_from_deg,
+            sw.pan_to_deg,
+            sw.pan_step_deg,
+            sw.tilt_from_deg,
+            sw.tilt_to_deg,
+            sw.tilt_step_deg,
+            sw.samples,
+        )
+        self.sweeper = SweepService(
+            robot.lidar,
+            robot.pan,
+            robot.tilt,
+            self.i2c,
+            self.pose,
+            self.gate,
+            make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha),
+            head_geometry(config),
+            self._emit,
+            release_when_idle=config.servos.release_when_idle,
+        )
+        self.navigator = Navigator(
+            self.pose, self.guard, drive_speed=sw.drive_speed, turn_speed=sw.turn_speed
+        )
+        self.stream: Any = None
+        self.result = MissionResult()
+        self._batch: list[SweepPoint] = []
+        self._started_wall = time.monotonic()
+        self._fixes_published = 0
+        self._moves_seen = 0
+
+    def _robot_moving(self) -> bool:
+        """Whether the robot moves now or has moved since the previous camera frame."""
+        drive = self.robot.drive
+        if drive is None:
+            return False
+        moved = drive.moves != self._moves_seen
+        self._moves_seen = drive.moves
+        return moved or drive.is_moving
+
+    # ---------------------------------------------------------------- points
+
+    async def _emit(self, point: SweepPoint) -> None:
+        self.result.points.append(point)
+        if point.failed:
+            log.warning(
+                "step failed station=%d step=%d pan=%g tilt=%g reason=%s",
+                point.station,
+                point.step,
+                point.pan_deg,
+                point.tilt_deg,
+                point.failed,
+            )
+            return
+        self._batch.append(point)
+        if len(self._batch) >= 20:
+            self._flush_batch()
+
+    def _flush_batch(self) -> None:
+        if self.stream is not None and self._batch:
+            colours = distance_colours([p.range_m for p in self._batch], COLOUR_RANGE_M)
+            self.stream.publish_points(self._batch, colours, self._batch[-1].stamp_ns)
+        self._batch = []
+
+    # ---------------------------------------------------------------- outputs
+
+    def write_outputs(self) -> list[str]:
+        """The cloud, the path and the pictures, each replaced atomically."""
+        out = self.out_dir
+        good = [p for p in self.result.points if p.ok]
+        xyz = np.array([[p.x_m, p.y_m, p.z_m] for p in good], dtype=np.float64).reshape(-1, 3)
+        colours = distance_colours([p.range_m for p in good], COLOUR_RANGE_M)
+        stations = np.array([p.station for p in good], dtype=np.uint8)
+        path = [
+            (pose.stamp_ns / 1e9, pose.x_m, pose.y_m, pose.yaw_rad)
+            for pose in self.pose.history.all()[::5]
+        ]
+        self.result.path = path
+        anchor = self.gps.anchor
+        written = []
+        for name, data in (
+            ("cloud.ply", ply_bytes(xyz, colours, stations)),
+            ("cloud.pcd", pcd_bytes(xyz, colours, stations)),
+            ("path.csv", path_csv(path, anchor)),
+        ):
+            atomic_write(out / name, data)
+            written.append(name)
+        if anchor is not None:
+            stations_xy = [(x, y) for x, y, _, _ in self.result.station_poses]
+            atomic_write(out / "path.geojson", path_geojson(path, stations_xy, anchor))
+            written.append("path.geojson")
+        top, perspective = cloud_pictures(xyz, colours, [(x, y) for _, x, y, _ in path])
+        atomic_write(out / "cloud_top.png", top)
+        atomic_write(out / "cloud_perspective.png", perspective)
+        written += ["cloud_top.png", "cloud_perspective.png"]
+        self.result.outputs = written
+        log.info(
+            "outputs written dir=%s points=%d failed=%d",
+            out,
+            len(good),
+            len(self.result.points) - len(good),
+        )
+        return written
+
+    # ---------------------------------------------------------------- services
+
+    async def _publish(self) -> None:
+        loop = asyncio.get_running_loop()
+        next_camera = next_status = loop.time()
+        while True:
+            now = loop.time()
+            stream = self.stream
+            if stream is not None:
+                pose = self.pose.history.latest()
+                if pose is not None:
+                    stream.publish_pose(pose)
+                for fix in self.gps.fixes[self._fixes_published :]:
+                    stream.publish_fix(fix, int(now * 1e9))
+                self._fixes_published = len(self.gps.fixes)
+                if now >= next_camera and self.gate.latest_frame is not None:
+                    frame: Any = self.gate.latest_frame
+                    boxes = self.gate.gate.last_boxes if self.gate.gate else ()
+                    stream.publish_camera(frame.image, boxes, int(now * 1e9))
+                    next_camera = now + 1.0 / self.config.stream.camera_hz
+                if now >= next_status:
+                    stream.publish_status(self.status(), int(now * 1e9))
+                    next_status = now + 1.0
+            await asyncio.sleep(0.1)
+
+    def status(self) -> dict[str, Any]:
+        done, total = self.sweeper.progress
+        gate = self.gate.gate
+        return {
+            "station": self.sweeper.station,
+            "steps_done": done,
+            "steps_total": total,
+            "points": sum(p.ok for p in self.result.points),
+            "steps_failed": sum(not p.ok for p in self.result.points),
+            "lidar": self.sweeper.stats.health,
+            "motion_gate": gate.state.value if gate else "off",
+            "pauses": len(gate.pauses) if gate else 0,
+            "gps_fix": self.gps.has_fix,
+            "i2c_errors": sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0,
+            "blocked": self.guard.blocked.side if self.guard.blocked else "",
+        }
+
+    async def _mission(self) -> None:
+        cfg = self.config.sweep
+        await asyncio.wait_for(self.pose.ready.wait(), 30.0)
+        if (
+            cfg.calibrate_compass == "if-missing"
+            and self.robot.compass is not None
+            and not calibration_path(self.config).exists()
+        ):
+            from robot.calibrate import CalibrationError, calibrate_compass_async
+
+            log.info("no compass calibration stored: spinning to calibrate")
+            try:
+                await calibrate_compass_async(self.robot)
+                self.result.calibrated = True
+            except CalibrationError as exc:
+                log.error("compass calibration failed error=%s: headings uncorrected", exc)
+            self.pose.estimator.yaw_rad = None  # take the first calibrated reading as truth
+            await self.pose.read_compass_once()
+        for index, (x, y) in enumerate(cfg.stations):
+            station = index + 1
+            reached = True
+            if (
+                index > 0
+                or math.hypot(x - self.pose.latest().x_m, y - self.pose.latest().y_m) > 0.05
+            ):
+                log.info("driving to station=%d x=%.2f y=%.2f", station, x, y)
+                reached = await self.navigator.go_to(x, y)
+            if cfg.face is not None:
+                here = self.pose.latest()
+                await self.navigator.turn_to(
+                    math.atan2(cfg.face[1] - here.y_m, cfg.face[0] - here.x_m)
+                )
+            self.guard.stop()
+            # Let the heading settle on the compass before measuring from here.
+            await asyncio.sleep(HEADING_SETTLE_S)
+            here = self.pose.latest()
+            self.result.stations_reached.append(reached)
+            self.result.station_poses.append(
+                (here.x_m, here.y_m, here.yaw_rad, here.stamp_ns / 1e9)
+            )
+            log.info(
+                "sweep start station=%d x=%.3f y=%.3f yaw_deg=%.2f steps=%d",
+                station,
+                here.x_m,
+                here.y_m,
+                math.degrees(here.yaw_rad),
+                len(self.pattern.steps()),
+            )
+            points = await self.sweeper.sweep(self.pattern, station)
+            self._flush_batch()
+            log.info(
+                "sweep done station=%d points=%d failed=%d",
+                station,
+                sum(p.ok for p in points),
+                sum(not p.ok for p in points),
+            )
+            self.write_outputs()
+
+    async def run(
+        self,
+        *,
+        once: bool = True,
+        stop: asyncio.Event | None = None,
+        background: list[Any] | None = None,
+    ) -> MissionResult:
+        """Run the services and the mission; returns when the mission is done (``once``) or
+        when ``stop`` is set or SIGTERM/SIGINT arrives."""
+        loop = asyncio.get_running_loop()
+        stop = stop or asyncio.Event()
+        installed = []
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, stop.set)
+                installed.append(sig)
+        start_sim = loop.time()
+        if self.stream_enabled:
+            from services.stream import LiveStream
+
+            s = self.config.stream
+            self.stream = LiveStream(s.host, s.port, allow_remote=s.allow_remote)
+            self.result.stream_port = self.stream.port
+        try:
+            async with asyncio.TaskGroup() as group:
+                tasks = [
+                    group.create_task(self.pose.run(), name="pose"),
+                    group.create_task(self.gate.run(), name="motion"),
+                    group.create_task(self.guard.run(), name="obstacles"),
+                    group.create_task(self.gps.run(), name="gps"),
+                    group.create_task(self._publish(), name="publish"),
+                ]
+                tasks += [group.create_task(coro, name=name) for name, coro in (background or [])]
+                mission = group.create_task(self._mission(), name="mission")
+                stopper = group.create_task(stop.wait(), name="stop")
+                done, _ = await asyncio.wait(
+                    {mission, stopper}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if mission in done and not once and mission.exception() is None:
+                    log.info("mission complete: idle, streaming until stopped")
+                    await stopper
+                self.result.interrupted = stopper.done() and not (
+                    mission.done() and not mission.cancelled()
+                )
+                for task in [*tasks, mission, stopper]:
+                    task.cancel()
+        except* SensorError as group_error:
+            for exc in group_error.exceptions:
+                log.error("service failed error=%s", exc)
+            raise
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            self.guard.stop()
+            for servo in (self.robot.pan, self.robot.tilt):
+                if servo is not None:
+                    with contextlib.suppress(Exception):
+                        servo.release()
+            self._flush_batch()
+            self.write_outputs()
+            if self.stream is not None:
+                self.stream.close()
+            for worker in (self.i2c, self.gpio, self.serial, self.camera_worker):
+                worker.close()
+        gate = self.gate.gate
+        self.result.pauses = list(gate.pauses) if gate else []
+        self.result.anchor, self.result.anchor_source = self.gps.anchor, self.gps.anchor_source
+        self.result.sim_time_s = loop.time() - start_sim
+        self.result.wall_time_s = time.monotonic() - self._started_wall
+        self.result.stats = dataclasses.asdict(self.sweeper.stats) | {
+            "obstacle_stops": self.guard.stops
+        }
+        return self.result

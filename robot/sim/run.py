@@ -1,0 +1,293 @@
+"""``robotd sim``: the whole daemon against the simulated robot, and what only a simulator knows.
+
+The daemon is the one ``robotd run`` starts on the Pi, with the same drivers; only the
+buses are emulated and time is virtual (unless ``--realtime``). After the run,
+``summary.json`` records what happened (points, failed steps, pauses, stations, simulated and
+wall time) and the truth comparison: the pose error at each station (the daemon's estimate
+against the body's true pose), the cloud's RMS distance to the true surfaces, and whether
+any point was measured while the person was moving in the camera's view.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import datetime as dt
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.timing import SYSTEM, Timing
+from robot.config import Config, EmulationSection, RobotSection
+from robot.daemon import Daemon, MissionResult
+from robot.hardware import build_robot
+from robot.sim.clock import VirtualTimeLoop, VirtualTiming
+from robot.sim.robot import SimRobot
+from robot.sim.scenarios import Scenario, scenario
+from services.export import atomic_write
+
+log = logging.getLogger("robotd.sim")
+
+
+def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, seed: int) -> Config:
+    """The configuration the simulated robot runs: the scenario's stations and pattern."""
+    x0, y0 = chosen.stations[0]
+    pattern = chosen.short_pattern if short else chosen.pattern
+    sweep = dataclasses.replace(
+        base.sweep,
+        pan_from_deg=pattern.pan_from_deg,
+        pan_to_deg=pattern.pan_to_deg,
+        pan_step_deg=pattern.pan_step_deg,
+        tilt_from_deg=pattern.tilt_from_deg,
+        tilt_to_deg=pattern.tilt_to_deg,
+        tilt_step_deg=pattern.tilt_step_deg,
+        samples=pattern.samples,
+        # The daemon's local frame starts where the robot stands: shift the scenario's.
+        stations=tuple((x - x0, y - y0) for x, y in chosen.stations),
+        face=(chosen.centre[0] - x0, chosen.centre[1] - y0),
+    )
+    return dataclasses.replace(
+        base,
+        robot=RobotSection(hardware="emulated", state_dir=str(out_dir / "state")),
+        sweep=sweep,
+        emulation=EmulationSection(faults=base.emulation.faults, seed=seed),
+    )
+
+
+class Progress:
+    """A progress bar on a terminal; a log line every ``every_s`` seconds otherwise."""
+
+    def __init__(self, daemon: Daemon, stations: int, *, every_s: float = 10.0) -> None:
+        self.daemon, self.stations, self.every_s = daemon, stations, every_s
+        self.tty = sys.stderr.isatty()
+        self._last = time.monotonic()
+
+    async def run(self) -> None:
+        while True:
+            self.show()
+            await asyncio.sleep(0.5)
+
+    def show(self, final: bool = False) -> None:
+        status = self.daemon.status()
+        done, total = status["steps_done"], max(status["steps_total"], 1)
+        station = max(status["station"], 1)
+        fraction = ((station - 1) + done / total) / self.stations
+        text = (
+            f"station {station}/{self.stations} step {done}/{total} points {status['points']} "
+            f"pauses {status['pauses']} gate {status['motion_gate']}"
+        )
+        if self.tty:
+            bar = "#" * int(fraction * 30)
+            sys.stderr.write(f"\r[{bar:<30}] {fraction * 100:5.1f}% {text}   ")
+            if final:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        elif final or time.monotonic() - self._last >= self.every_s:
+            self._last = time.monotonic()
+            log.info("progress %.0f%% %s", fraction * 100, text.replace(" ", "_", 0))
+
+
+def default_out_dir(name: str) -> Path:
+    return Path("robotd-out") / f"{name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def run_sim(
+    base: Config,
+    name: str = "room",
+    *,
+    out_dir: Path | None = None,
+    realtime: bool = False,
+    seed: int = 0,
+    short: bool = False,
+    stream: bool = True,
+    max_sim_s: float = 6 * 3600.0,
+) -> dict[str, Any]:
+    """Run a scenario to completion; returns the summary (also written to summary.json)."""
+    chosen = scenario(name, seed)
+    out = out_dir or default_out_dir(name)
+    out.mkdir(parents=True, exist_ok=True)
+    config = sim_config(base, chosen, out_dir=out, short=short, seed=seed)
+    if not stream:
+        config = dataclasses.replace(
+            config, stream=dataclasses.replace(config.stream, enabled=False)
+        )
+    loop: asyncio.AbstractEventLoop = asyncio.new_event_loop() if realtime else VirtualTimeLoop()
+    timing: Timing = SYSTEM if realtime else VirtualTiming(loop)  # type: ignore[arg-type]
+    wall_start = time.monotonic()
+    sim = SimRobot(config, chosen, timing=timing, threaded=realtime)
+    robot = build_robot(config, sim=sim, timing=timing, inline=not realtime)
+    daemon = Daemon(config, robot, out, inline=not realtime)
+    progress = Progress(daemon, len(config.sweep.stations))
+    log.info(
+        "sim start scenario=%s seed=%d out=%s realtime=%s short=%s",
+        name,
+        seed,
+        out,
+        realtime,
+        short,
+    )
+    try:
+        stop = asyncio.Event()
+
+        async def time_limit() -> None:
+            # A simulated run must end: a mission stuck in simulated time would otherwise
+            # spin the CPU forever at thousands of simulated seconds per second.
+            await asyncio.sleep(max_sim_s)
+            log.error(
+                "sim stopped at its time limit sim_s=%.0f: the mission did not finish", max_sim_s
+            )
+            stop.set()
+
+        background: list[tuple[str, Any]] = [
+            ("progress", progress.run()),
+            ("time-limit", time_limit()),
+        ]
+        if realtime:
+            sim.start_thread()
+        else:
+            background.append(("sim-body", sim.run_async()))
+        result = loop.run_until_complete(daemon.run(once=True, stop=stop, background=background))
+    finally:
+        progress.show(final=True)
+        robot.close()
+        loop.close()
+    summary = summarise(
+        chosen, sim, daemon, result, seed=seed, short=short, wall_s=time.monotonic() - wall_start
+    )
+    atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    log.info(
+        "sim done scenario=%s points=%d wall_s=%.1f out=%s",
+        name,
+        summary["points"],
+        summary["wall_time_s"],
+        out,
+    )
+    return summary
+
+
+def _true_pose_at(sim: SimRobot, t: float) -> tuple[float, float, float]:
+    times = np.array([row[0] for row in sim.truth])
+    i = int(np.clip(np.searchsorted(times, t), 0, len(times) - 1))
+    _, x, y, yaw = sim.truth[i]
+    return x, y, yaw
+
+
+def _moving_in_view_intervals(
+    chosen: Scenario, sim: SimRobot, min_area_px: int
+) -> list[tuple[float, float]]:
+    """When a walking person was discernible in the camera's frames.
+
+    From the renderer's own record of each frame: the person counts as in view when their
+    figure covers at least the motion detector's ``min_area_px`` (a smaller sliver is below
+    what any detector tuned to ignore noise can see). Each interval runs from the frame
+    before the first such frame (the person entered between the two) to its last frame.
+    """
+    intervals: list[tuple[float, float]] = []
+    previous_t: float | None = None
+    start: float | None = None
+    for t, area in sim.person_pixels:
+        moving = any(w.moving(t) for w in chosen.world.walkers)
+        inside = moving and area >= min_area_px
+        if inside and start is None:
+            start = previous_t if previous_t is not None else t
+        elif not inside and start is not None:
+            intervals.append((start, t))
+            start = None
+        previous_t = t
+    if start is not None and previous_t is not None:
+        intervals.append((start, previous_t))
+    return intervals
+
+
+def summarise(
+    chosen: Scenario,
+    sim: SimRobot,
+    daemon: Daemon,
+    result: MissionResult,
+    *,
+    seed: int,
+    short: bool,
+    wall_s: float,
+) -> dict[str, Any]:
+    x0, y0 = chosen.stations[0]
+    good = [p for p in result.points if p.ok]
+    xyz = np.array([[p.x_m + x0, p.y_m + y0, p.z_m] for p in good]).reshape(-1, 3)
+    ranges = np.array([p.range_m for p in good], dtype=np.float64)
+    distances = chosen.world.distance_to_surfaces(xyz) if len(xyz) else np.zeros(0)
+    near = ranges < 5.0
+    stations = []
+    for index, (x, y, yaw, t) in enumerate(result.station_poses):
+        tx, ty, tyaw = _true_pose_at(sim, t)
+        stations.append(
+            {
+                "station": index + 1,
+                "reached": result.stations_reached[index]
+                if index < len(result.stations_reached)
+                else False,
+                "estimate": {
+                    "x_m": round(x + x0, 4),
+                    "y_m": round(y + y0, 4),
+                    "yaw_deg": round(math.degrees(yaw), 3),
+                },
+                "truth": {
+                    "x_m": round(tx, 4),
+                    "y_m": round(ty, 4),
+                    "yaw_deg": round(math.degrees(tyaw), 3),
+                },
+                "position_error_m": round(math.hypot(x + x0 - tx, y + y0 - ty), 4),
+                "yaw_error_deg": round(
+                    abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))), 3
+                ),
+            }
+        )
+    moving = _moving_in_view_intervals(chosen, sim, daemon.config.motion.min_area_px)
+    spoiled = [
+        p.step
+        for p in good
+        if any(p.first_sample_ns / 1e9 <= b and p.last_sample_ns / 1e9 >= a for a, b in moving)
+    ]
+    stats = result.stats
+    return {
+        "scenario": chosen.name,
+        "description": chosen.description,
+        "seed": seed,
+        "short": short,
+        "points": len(good),
+        "steps": len(result.points),
+        "steps_failed": len(result.points) - len(good),
+        "steps_remeasured": stats.get("steps_remeasured", 0),
+        "failures": dict(stats.get("failures", {})),
+        "lidar_outages": len(stats.get("lidar_outages", [])),
+        "obstacle_stops": stats.get("obstacle_stops", 0),
+        "compass_calibrated_at_start": result.calibrated,
+        "stations": stations,
+        "pauses": [
+            {"start_s": round(a, 3), "end_s": round(b, 3), "duration_s": round(b - a, 3)}
+            for a, b in result.pauses
+        ],
+        "person_moving_in_view": [
+            {"start_s": round(a, 3), "end_s": round(b, 3)} for a, b in moving
+        ],
+        "points_taken_while_person_moved_in_view": len(spoiled),
+        "cloud_rms_to_true_surfaces_m": {
+            "under_5_m": round(float(np.sqrt(np.mean(distances[near] ** 2))), 5)
+            if near.any()
+            else None,
+            "all": round(float(np.sqrt(np.mean(distances**2))), 5) if len(distances) else None,
+            "points_under_5_m": int(near.sum()),
+        },
+        "gps": {
+            "anchor": dataclasses.asdict(result.anchor) if result.anchor else None,
+            "anchor_source": result.anchor_source or "none: local coordinates only",
+            "fixes": len(daemon.gps.fixes),
+        },
+        "sim_time_s": round(result.sim_time_s, 3),
+        "wall_time_s": round(wall_s, 3),
+        "outputs": sorted([*result.outputs, "summary.json"]),
+    }

@@ -1,0 +1,235 @@
+"""The live stream: a Foxglove WebSocket server (foxglove-sdk) with robotd's channels.
+
+The Foxglove app and the open-source Lichtblick viewer both speak this protocol
+(subprotocol ``foxglove.sdk.v1``, the same wire format as ``foxglove.websocket.v1``).
+Channels:
+
+==========================  ======================  =========================================
+topic                       schema                  what
+==========================  ======================  =========================================
+``/robotd/points``          foxglove.PointCloud     each batch of new points, frame ``world``
+``/robotd/pose``            foxglove.PoseInFrame    the robot's pose
+``/tf``                     foxglove.FrameTransforms  world -> base_link
+``/robotd/gps``             foxglove.LocationFix    each GPS fix
+``/robotd/camera``          foxglove.CompressedImage  JPEG with motion boxes, throttled
+``/robotd/status``          JSON                    sweep progress, health, pauses
+``/robotd/log``             foxglove.Log            robotd's log lines
+==========================  ======================  =========================================
+
+The SDK copies each message into a bounded per-client queue and drops the oldest when a
+viewer falls behind, so a slow or stalled viewer never slows the sweep. The server binds
+127.0.0.1 unless ``[stream] allow_remote`` says otherwise; reach it over ssh with
+``ssh -L 8765:localhost:8765 pi@robot``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import foxglove
+import numpy as np
+from foxglove.channels import (
+    CompressedImageChannel,
+    FrameTransformsChannel,
+    LocationFixChannel,
+    LogChannel,
+    PointCloudChannel,
+    PoseInFrameChannel,
+)
+from foxglove.messages import (
+    CompressedImage,
+    FrameTransform,
+    FrameTransforms,
+    LocationFix,
+    Log,
+    LogLevel,
+    PackedElementField,
+    PackedElementFieldNumericType,
+    PointCloud,
+    Pose,
+    PoseInFrame,
+    Quaternion,
+    Timestamp,
+    Vector3,
+)
+
+from drivers.gps import GpsFix
+from services.messages import SweepPoint
+from services.odometry import Pose as RobotPose
+
+log = logging.getLogger("robotd.stream")
+
+#: x y z float32, then red green blue alpha uint8: 16 bytes per point.
+POINT_STRIDE = 16
+_POINT = struct.Struct("<fffBBBB")
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def _stamp(ns: int) -> Timestamp:
+    return Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def _yaw_quaternion(yaw: float) -> Quaternion:
+    return Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+
+
+def point_cloud(points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> PointCloud:
+    data = bytearray()
+    for p, (r, g, b) in zip(points, colours, strict=True):
+        data += _POINT.pack(p.x_m, p.y_m, p.z_m, int(r), int(g), int(b), 255)
+    u8, f32 = PackedElementFieldNumericType.Uint8, PackedElementFieldNumericType.Float32
+    fields = [
+        PackedElementField(name="x", offset=0, type=f32),
+        PackedElementField(name="y", offset=4, type=f32),
+        PackedElementField(name="z", offset=8, type=f32),
+        PackedElementField(name="red", offset=12, type=u8),
+        PackedElementField(name="green", offset=13, type=u8),
+        PackedElementField(name="blue", offset=14, type=u8),
+        PackedElementField(name="alpha", offset=15, type=u8),
+    ]
+    return PointCloud(
+        timestamp=_stamp(stamp_ns),
+        frame_id="world",
+        pose=Pose(position=Vector3(x=0, y=0, z=0), orientation=Quaternion(x=0, y=0, z=0, w=1)),
+        point_stride=POINT_STRIDE,
+        fields=fields,
+        data=bytes(data),
+    )
+
+
+class LiveStream:
+    """The server and its channels. ``port`` is the bound port (0 in tests picks a free one)."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        *,
+        allow_remote: bool = False,
+        name: str = "robotd",
+    ) -> None:
+        if host not in LOOPBACK:
+            if not allow_remote:
+                raise ValueError(
+                    f"stream host {host!r} is not loopback; set [stream] allow_remote = true to expose it"
+                )
+            log.warning(
+                "stream exposed beyond this machine host=%s port=%d: anyone who can reach it sees the robot",
+                host,
+                port,
+            )
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        self.host = host
+        self.port = self.server.port
+        ctx = self.context
+        self.points = PointCloudChannel("/robotd/points", context=ctx)
+        self.pose = PoseInFrameChannel("/robotd/pose", context=ctx)
+        self.tf = FrameTransformsChannel("/tf", context=ctx)
+        self.gps = LocationFixChannel("/robotd/gps", context=ctx)
+        self.camera = CompressedImageChannel("/robotd/camera", context=ctx)
+        self.logs = LogChannel("/robotd/log", context=ctx)
+        self.status = foxglove.Channel("/robotd/status", context=ctx)
+        self.published_points = 0
+        self.handler = _LogForwarder(self)
+        logging.getLogger().addHandler(self.handler)
+        log.info("stream listening host=%s port=%d", host, self.port)
+
+    def publish_points(self, points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> None:
+        if not points:
+            return
+        self.points.log(point_cloud(points, colours, stamp_ns), log_time=stamp_ns)
+        self.published_points += len(points)
+
+    def publish_pose(self, pose: RobotPose) -> None:
+        stamp = _stamp(pose.stamp_ns)
+        orientation = _yaw_quaternion(pose.yaw_rad)
+        position = Vector3(x=pose.x_m, y=pose.y_m, z=0.0)
+        self.pose.log(
+            PoseInFrame(
+                timestamp=stamp,
+                frame_id="world",
+                pose=Pose(position=position, orientation=orientation),
+            ),
+            log_time=pose.stamp_ns,
+        )
+        transform = FrameTransform(
+            timestamp=stamp,
+            parent_frame_id="world",
+            child_frame_id="base_link",
+            translation=position,
+            rotation=orientation,
+        )
+        self.tf.log(FrameTransforms(transforms=[transform]), log_time=pose.stamp_ns)
+
+    def publish_fix(self, fix: GpsFix, stamp_ns: int) -> None:
+        self.gps.log(
+            LocationFix(
+                timestamp=_stamp(stamp_ns),
+                frame_id="gps",
+                latitude=fix.latitude_deg,
+                longitude=fix.longitude_deg,
+                altitude=fix.altitude_m or 0.0,
+            ),
+            log_time=stamp_ns,
+        )
+
+    def publish_camera(
+        self, image: np.ndarray[Any, Any], boxes: Sequence[tuple[int, int, int, int]], stamp_ns: int
+    ) -> None:
+        frame = image.copy()
+        for x, y, w, h in boxes:
+            cv2.rectangle(frame, (x, y), (x + w, y + h), (0, 0, 255), 2)
+        ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
+        if ok:
+            self.camera.log(
+                CompressedImage(
+                    timestamp=_stamp(stamp_ns),
+                    frame_id="camera",
+                    data=jpeg.tobytes(),
+                    format="jpeg",
+                ),
+                log_time=stamp_ns,
+            )
+
+    def publish_status(self, status: dict[str, Any], stamp_ns: int) -> None:
+        self.status.log(status, log_time=stamp_ns)
+
+    def close(self) -> None:
+        logging.getLogger().removeHandler(self.handler)
+        self.server.stop()
+
+
+class _LogForwarder(logging.Handler):
+    _LEVELS = {
+        logging.DEBUG: LogLevel.Debug,
+        logging.INFO: LogLevel.Info,
+        logging.WARNING: LogLevel.Warning,
+        logging.ERROR: LogLevel.Error,
+        logging.CRITICAL: LogLevel.Fatal,
+    }
+
+    def __init__(self, stream: LiveStream) -> None:
+        super().__init__(logging.INFO)
+        self.stream = stream
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            ns = int(record.created * 1e9)
+            level = self._LEVELS.get(record.levelno, LogLevel.Info)
+            message = Log(
+                timestamp=_stamp(ns),
+                level=level,
+                message=record.getMessage(),
+                name=record.name,
+                file=record.pathname,
+                line=record.lineno,
+            )
+            self.stream.logs.log(message, log_time=ns)
+        except Exception:  # a log handler must never raise into the code that logs
+            self.handleError(record)
