@@ -164,7 +164,7 @@ class LidarLiteV3:
         backoff_s: float = 0.001,
         bias_every: int = 100,
         write_settle_s: float = 0.001,
-        poll_interval_s: float = 0.0002,
+        poll_interval_s: float = 0.0005,
         lock: threading.Lock | threading.RLock | None = None,
         timing: Timing = SYSTEM,
     ) -> None:

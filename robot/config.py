@@ -497,6 +497,12 @@ def _check_range(value: float, file: str, key: str, meta: typing.Mapping[str, An
         raise ConfigError(file, key, f"expected {_expected(meta)}, got {shown}")
 
 
+def validate(config: Config, file: str = "<derived configuration>") -> Config:
+    """Check a configuration built in code (the simulator's) as a file would be checked."""
+    _check_consistency(config, file)
+    return config
+
+
 def _check_consistency(config: Config, file: str) -> None:
     for name in ("pan", "tilt"):
         axis: ServoAxisSection = getattr(config, name)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import math
 import signal
@@ -173,6 +172,7 @@ class Daemon:
         self._started_wall = time.monotonic()
         self._fixes_published = 0
         self._moves_seen = 0
+        self._index: dict[tuple[int, int], int] = {}
 
     def _robot_moving(self) -> bool:
         """Whether the robot moves now or has moved since the previous camera frame."""
@@ -186,7 +186,13 @@ class Daemon:
     # ---------------------------------------------------------------- points
 
     async def _emit(self, point: SweepPoint) -> None:
-        self.result.points.append(point)
+        # A step measured again (after a LIDAR outage) replaces its failed first try.
+        key = (point.station, point.step)
+        if key in self._index:
+            self.result.points[self._index[key]] = point
+        else:
+            self._index[key] = len(self.result.points)
+            self.result.points.append(point)
         if point.failed:
             log.warning(
                 "step failed station=%d step=%d pan=%g tilt=%g reason=%s",
@@ -416,7 +422,16 @@ class Daemon:
         self.result.anchor, self.result.anchor_source = self.gps.anchor, self.gps.anchor_source
         self.result.sim_time_s = loop.time() - start_sim
         self.result.wall_time_s = time.monotonic() - self._started_wall
-        self.result.stats = dataclasses.asdict(self.sweeper.stats) | {
-            "obstacle_stops": self.guard.stops
+        stats = self.sweeper.stats
+        # Not dataclasses.asdict: it rebuilds a Counter from (key, value) pairs as keys.
+        self.result.stats = {
+            "steps_done": stats.steps_done,
+            "steps_failed": stats.steps_failed,
+            "steps_remeasured": stats.steps_remeasured,
+            "samples_taken": stats.samples_taken,
+            "failures": dict(stats.failures),
+            "lidar_outages": list(stats.lidar_outages),
+            "health": stats.health,
+            "obstacle_stops": self.guard.stops,
         }
         return self.result

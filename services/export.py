@@ -181,6 +181,8 @@ def cloud_pictures(
     """(top view PNG, perspective PNG): points in their colours, the path in red."""
     p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     colours = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[:, ::-1]  # to BGR
+    finite = np.isfinite(p).all(axis=1)
+    p, colours = p[finite], colours[finite]
     route = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
     top = _render(p, colours, route, size, view="top")
     perspective = _render(p, colours, route, size, view="perspective")

@@ -124,13 +124,20 @@ class MotionGate:
     #: Time of the latest frame that showed no motion.
     last_still_s: float = -1e9
     #: Counts motion pauses; with ``motion_since_s`` the sweep finds the samples to drop:
-    #: the scene was last known still at ``motion_since_s``, before the run of moving frames
-    #: that caused the latest pause.
+    #: the scene was last known still at ``motion_since_s``, the still frame before the last
+    #: one preceding the run of moving frames that caused the latest pause.
     pause_serial: int = 0
     motion_since_s: float = -1e9
     _still_before_run_s: float = -1e9
+    _previous_still_s: float = -1e9
     _rewarm: bool = False
     _candidate: bool = False
+
+    @property
+    def confirmed_still_s(self) -> float:
+        """The latest time the scene is known still: the earlier of the last two still
+        frames (the later one alone could be a sliver of an entering person)."""
+        return self._previous_still_s
 
     @property
     def motion_pause_active(self) -> bool:
@@ -149,11 +156,14 @@ class MotionGate:
         self.last_boxes = result.boxes
         if result.moving:
             if self._moving_frames == 0:
-                self._still_before_run_s = self.last_still_s
+                # A person entering shows first as a sliver the detector may not pass: the
+                # scene counts as last known still one still frame earlier.
+                self._still_before_run_s = self._previous_still_s
             self._moving_frames += 1
             self._last_motion_s = now_s
         else:
             self._moving_frames = 0
+            self._previous_still_s = self.last_still_s
             self.last_still_s = now_s
         if self.state is GateState.UNKNOWN or self._rewarm:
             # The first frames after (re)start, or after the camera itself moved: each frame

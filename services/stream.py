@@ -28,7 +28,7 @@ import logging
 import math
 import struct
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import foxglove
@@ -206,7 +206,7 @@ class LiveStream:
 
 
 class _LogForwarder(logging.Handler):
-    _LEVELS = {
+    _LEVELS: ClassVar[dict[int, LogLevel]] = {
         logging.DEBUG: LogLevel.Debug,
         logging.INFO: LogLevel.Info,
         logging.WARNING: LogLevel.Warning,

@@ -7,15 +7,17 @@ serpentine order, so the pan servo never flies back across its range.
 
 Motion (seed 001): the sweep waits while the motion gate is closed. The camera sees motion
 only a frame or two after it starts, so a step is not final when its samples are in: it is
-held until the gate has seen a still frame taken after the step's last sample. If instead
+held until the gate has seen two still frames taken after the step's last sample (a person
+entering can show as a sliver too small for the detector in the first frame). If instead
 a motion pause comes whose motion began (``motion_since_s``: the last still frame before
 it) before a held step's last sample, that step and every later one are dropped, and the
 sweep goes back and measures them again once the scene is still. No sample taken during
 motion is used, and no step is lost.
 
 Failures: a step with no valid sample is marked failed (with the reason), counted, logged
-and passed on; the sweep goes on. After ``degraded_after`` failed steps in a row the LIDAR
-counts as gone: health goes to "degraded", the sweep probes it every second, and when it
+and passed on; the sweep goes on. A step that sees nothing (the sky: "invalid signal") is a
+failed step, not a fault. After ``degraded_after`` steps in a row in which the LIDAR did not
+answer at all (bus errors, timeouts) it counts as gone: health goes to "degraded", the sweep probes it every second, and when it
 answers again the failed run of steps is measured again.
 """
 
@@ -168,7 +170,7 @@ class SweepService:
             await self.gate.wait_open()
             pan, tilt = steps[i]
             point, last_sample_s = await self._measure(i, pan, tilt, pattern.samples, station)
-            if point.failed:
+            if point.failed and _lidar_silent(point.failed):
                 failed_run.append(i)
                 if len(failed_run) >= self.degraded_after:
                     await self._wait_for_lidar()
@@ -194,14 +196,15 @@ class SweepService:
         return ordered
 
     def _seen_still_after(self, held: _Held) -> bool:
-        """True when the camera has shown a still scene after the step's last sample."""
+        """True when the camera has shown the scene still after the step's last sample."""
         gate = self.gate.gate
         if gate is None:
             return True
         if gate.state is GateState.UNKNOWN:
             # No camera to ask: the policy decides (pause keeps the step until it returns).
             return gate.on_unknown == "continue"
-        return gate.last_still_s > held.last_sample_s
+        # Two still frames after the step: one could be a sliver the detector missed.
+        return gate.confirmed_still_s > held.last_sample_s
 
     async def _wait_for_next_frame(self) -> None:
         self.gate.changed.clear()
@@ -287,11 +290,17 @@ class SweepService:
                 reading = await self.i2c.call(lidar.measure)
             except SensorError:
                 continue
-            if reading.ok:
+            # Answering at all is enough: "invalid signal" is the sky, not a dead sensor.
+            if not reading.reason.startswith("bus error"):
                 break
         self.stats.lidar_outages.append((start, self._now()))
         self.stats.health = "ok"
         log.warning("lidar back after %.1f s: resuming", self._now() - start)
+
+
+def _lidar_silent(failed: str) -> bool:
+    """A failure that means the LIDAR did not answer (not: it saw nothing to measure)."""
+    return "bus error" in failed or "timeout" in failed or "error:" in failed
 
 
 class Navigator:

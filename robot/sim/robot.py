@@ -20,9 +20,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import heapq
 import math
 import random
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -217,6 +219,14 @@ class SimRobot:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.person_pixels: list[tuple[float, int]] = []
+        self._events: list[tuple[float, int, Callable[[], None]]] = []
+        self._range_key: tuple[float, ...] = ()
+        self._range_value = math.inf
+        self._scene_key: tuple[float, ...] = ()
+        self._scene: tuple[Any, ...] = ()
+        # Sensor noise: a fixed cycle of noise frames, picked by the frame number.
+        noise_rng = np.random.default_rng(seed + 11)
+        self._noise = noise_rng.integers(-3, 4, size=(8, config.camera.height, config.camera.width))
 
     # ---------------------------------------------------------------- what sensors see
 
@@ -242,9 +252,22 @@ class SimRobot:
 
     def _lidar_range(self) -> float | None:
         with self._lock:
-            self._advance(self.timing.monotonic())
-            origin, direction = self._lidar_ray()
-            distance = float(self.world.cast(origin, direction, self.timing.monotonic())[0])
+            now = self.timing.monotonic()
+            self._advance(now)
+            # The ten samples of a step see the same ray: cast it once while nothing moves.
+            key = (
+                self.head_deg[0],
+                self.head_deg[1],
+                self.pose.x_m,
+                self.pose.y_m,
+                self.pose.yaw_rad,
+            )
+            if key == self._range_key and self.world.is_static(now):
+                distance = self._range_value
+            else:
+                origin, direction = self._lidar_ray()
+                distance = float(self.world.cast(origin, direction, now)[0])
+                self._range_key, self._range_value = key, distance
         return distance if distance <= MAX_RANGE_M else None
 
     def _echo_range(self, relative_bearing_deg: float) -> float | None:
@@ -287,16 +310,22 @@ class SimRobot:
             cx = p.x_m + fwd * math.cos(p.yaw_rad)
             cy = p.y_m + fwd * math.sin(p.yaw_rad)
         focal = (width / 2) / math.tan(math.radians(self.params.camera_fov_deg / 2))
-        offsets = np.arctan((width / 2 - np.arange(width) - 0.5) / focal)
-        rays = directions(p.yaw_rad + offsets)
-        origins = np.repeat([[cx, cy, up]], width, axis=0)
-        static = self.world.cast(origins, rays, t, dynamic=False)
-        hit_x = cx + rays[:, 0] * np.where(np.isfinite(static), static, 50.0)
-        hit_y = cy + rays[:, 1] * np.where(np.isfinite(static), static, 50.0)
-        shade = 120 + 35 * np.sin((hit_x + hit_y) * 9.0) + 20 * np.cos(hit_x * 3.1 - hit_y * 2.3)
         rows = np.arange(height)[:, None]
         horizon = height / 2
-        image = np.clip(shade[None, :] + 0.25 * (rows - horizon) + self._texture, 0, 255)
+        key = (cx, cy, p.yaw_rad)
+        if key != self._scene_key:  # the static scene changes only when the body moves
+            offsets = np.arctan((width / 2 - np.arange(width) - 0.5) / focal)
+            rays = directions(p.yaw_rad + offsets)
+            origins = np.repeat([[cx, cy, up]], width, axis=0)
+            static = self.world.cast(origins, rays, t, dynamic=False)
+            hit_x = cx + rays[:, 0] * np.where(np.isfinite(static), static, 50.0)
+            hit_y = cy + rays[:, 1] * np.where(np.isfinite(static), static, 50.0)
+            shade = (
+                120 + 35 * np.sin((hit_x + hit_y) * 9.0) + 20 * np.cos(hit_x * 3.1 - hit_y * 2.3)
+            )
+            background = np.clip(shade[None, :] + 0.25 * (rows - horizon) + self._texture, 0, 255)
+            self._scene_key, self._scene = key, (origins, rays, static, background)
+        origins, rays, static, image = self._scene
         for walker in self.world.walkers:
             where = walker.position(t)
             if where is None:
@@ -317,8 +346,7 @@ class SimRobot:
                 area = int(figure.sum())
             #: (time, pixels of the person in the frame): the ground truth of "in view".
             self.person_pixels.append((t, area))
-        noise = np.random.default_rng(sequence).integers(-3, 4, size=image.shape)
-        grey = np.clip(image + noise, 0, 255).astype(np.uint8)
+        grey = np.clip(image + self._noise[sequence % len(self._noise)], 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
 
     # ---------------------------------------------------------------- physics
@@ -335,7 +363,13 @@ class SimRobot:
         with self._lock:
             self._advance(self.timing.monotonic() if now is None else now)
 
+    def at(self, when_s: float, action: Callable[[], None]) -> None:
+        """Run ``action`` once simulated time reaches ``when_s`` (fault and scene injection)."""
+        heapq.heappush(self._events, (when_s, len(self._events), action))
+
     def _advance(self, now: float) -> None:
+        while self._events and self._events[0][0] <= now:
+            heapq.heappop(self._events)[2]()
         dt_s = now - self._last_step
         if dt_s <= 0:
             return

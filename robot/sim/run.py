@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from drivers.timing import SYSTEM, Timing
-from robot.config import Config, EmulationSection, RobotSection
+from robot.config import Config, EmulationSection, RobotSection, validate
 from robot.daemon import Daemon, MissionResult
 from robot.hardware import build_robot
 from robot.sim.clock import VirtualTimeLoop, VirtualTiming
@@ -52,11 +52,14 @@ def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, se
         stations=tuple((x - x0, y - y0) for x, y in chosen.stations),
         face=(chosen.centre[0] - x0, chosen.centre[1] - y0),
     )
-    return dataclasses.replace(
-        base,
-        robot=RobotSection(hardware="emulated", state_dir=str(out_dir / "state")),
-        sweep=sweep,
-        emulation=EmulationSection(faults=base.emulation.faults, seed=seed),
+    return validate(
+        dataclasses.replace(
+            base,
+            robot=RobotSection(hardware="emulated", state_dir=str(out_dir / "state")),
+            sweep=sweep,
+            emulation=EmulationSection(faults=base.emulation.faults, seed=seed),
+        ),
+        f"scenario {chosen.name}",
     )
 
 
@@ -107,6 +110,7 @@ def run_sim(
     short: bool = False,
     stream: bool = True,
     max_sim_s: float = 6 * 3600.0,
+    on_daemon: Any = None,
 ) -> dict[str, Any]:
     """Run a scenario to completion; returns the summary (also written to summary.json)."""
     chosen = scenario(name, seed)
@@ -124,6 +128,8 @@ def run_sim(
     robot = build_robot(config, sim=sim, timing=timing, inline=not realtime)
     daemon = Daemon(config, robot, out, inline=not realtime)
     progress = Progress(daemon, len(config.sweep.stations))
+    if on_daemon is not None:
+        on_daemon(daemon)  # tests reach the running daemon (its stream port, its services)
     log.info(
         "sim start scenario=%s seed=%d out=%s realtime=%s short=%s",
         name,

@@ -179,8 +179,8 @@ def _hall(seed: int) -> Scenario:
         world,
         stations,
         centre,
-        Pattern(-90, 90, 3.0, -10, 50, 3.0, 10),
-        Pattern(-90, 90, 10.0, -10, 50, 15.0, 5),
+        Pattern(-90, 90, 3.0, -10, 45, 3.0, 10),
+        Pattern(-90, 90, 10.0, -10, 45, 15.0, 5),
         description="25 x 20 m hall with pillars (seed 001's mosque, Fig. 9)",
     )
 

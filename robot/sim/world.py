@@ -141,6 +141,12 @@ class World:
         self.slabs.extend(slabs)
         self._compile()
 
+    def is_static(self, t: float) -> bool:
+        """True when nothing in the world can change its shape at time ``t``."""
+        if any(trunk.sway_amplitude_m or trunk.canopy_density_per_m for trunk in self.trunks):
+            return False
+        return not any(walker.position(t) is not None for walker in self.walkers)
+
     # ------------------------------------------------------------------ ray casting
 
     def cast(self, origins: Any, directions: Any, t: float = 0.0, *, dynamic: bool = True) -> Array:
@@ -206,12 +212,13 @@ class World:
         outer = _cast_cylinder(o, d, cx, cy, trunk.canopy_outer_m, trunk.canopy_z0, trunk.height)
         inner = _cast_cylinder(o, d, cx, cy, trunk.canopy_inner_m, trunk.canopy_z0, trunk.height)
         crossing = np.isfinite(outer)
-        path = np.where(np.isfinite(inner), inner, outer + 2 * trunk.canopy_outer_m) - outer
+        entry = np.where(crossing, outer, 0.0)
+        path = np.where(crossing, np.where(np.isfinite(inner), inner, entry + 2 * trunk.canopy_outer_m) - entry, 0.0)
         p_hit = 1.0 - np.exp(-trunk.canopy_density_per_m * np.clip(path, 0.0, None))
         rolls = self._rng.random(len(o))
         depth = self._rng.random(len(o))
         hit = crossing & (rolls < p_hit)
-        result: Array = np.where(hit, outer + depth * np.clip(path, 0.0, None), np.inf)
+        result: Array = np.where(hit, entry + depth * np.clip(path, 0.0, None), np.inf)
         return result
 
     # ------------------------------------------------------------------ ground truth
