@@ -47,7 +47,14 @@ def test_room_summary_meets_its_truth(room: tuple[dict[str, Any], Path]) -> None
     assert summary["person_moving_in_view"]
     assert summary["points_taken_while_person_moved_in_view"] == 0
     assert summary["gps"]["anchor"] is None  # indoors: no fix, local coordinates only
-    for name in ("cloud.ply", "cloud.pcd", "path.csv", "cloud_top.png", "cloud_perspective.png", "summary.json"):
+    for name in (
+        "cloud.ply",
+        "cloud.pcd",
+        "path.csv",
+        "cloud_top.png",
+        "cloud_perspective.png",
+        "summary.json",
+    ):
         assert (out / name).stat().st_size > 0
     assert json.loads((out / "summary.json").read_text())["points"] == summary["points"]
 
@@ -63,7 +70,9 @@ def test_room_outputs_parse(room: tuple[dict[str, Any], Path]) -> None:
     assert (out / "cloud_top.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_same_seed_same_cloud_bit_for_bit(room: tuple[dict[str, Any], Path], tmp_path: Path) -> None:
+def test_same_seed_same_cloud_bit_for_bit(
+    room: tuple[dict[str, Any], Path], tmp_path: Path
+) -> None:
     _, out = room
     short_run(tmp_path)
     assert (tmp_path / "cloud.ply").read_bytes() == (out / "cloud.ply").read_bytes()
@@ -120,7 +129,9 @@ def test_motion_burst_mid_sweep_pauses_and_remeasures(tmp_path: Path) -> None:
 
         def start() -> None:
             # A person crosses in front of station 1, in the camera's view, mid-sweep.
-            sim.world.walkers[0] = Walker(((4.3, 0.4), (3.0, 3.1)), speed_m_s=1.0, start_s=sim.timing.monotonic())
+            sim.world.walkers[0] = Walker(
+                ((4.3, 0.4), (3.0, 3.1)), speed_m_s=1.0, start_s=sim.timing.monotonic()
+            )
 
         sim.at(25.0, start)
 
@@ -134,17 +145,25 @@ def test_motion_burst_mid_sweep_pauses_and_remeasures(tmp_path: Path) -> None:
 
 def test_five_percent_nack_completes_with_every_step_measured_or_marked(tmp_path: Path) -> None:
     base = load_config(None)
-    base = dataclasses.replace(base, emulation=dataclasses.replace(base.emulation, faults=("lidar.nack",)))
+    base = dataclasses.replace(
+        base, emulation=dataclasses.replace(base.emulation, faults=("lidar.nack",))
+    )
     summary = run_sim(base, "room", out_dir=tmp_path, short=True, stream=False)
     assert summary["steps"] == 3 * 217
     assert summary["points"] + summary["steps_failed"] == summary["steps"]
     assert summary["cloud_rms_to_true_surfaces_m"]["under_5_m"] <= 0.03
 
 
-def test_lidar_gone_for_5_s_degrades_and_resumes(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_lidar_gone_for_5_s_degrades_and_resumes(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     def unplug(daemon: Daemon) -> None:
         sim: SimRobot = daemon.robot.emulator
-        sim.at(20.0, lambda: None if sim.bus.detach(0x62) else None)
+
+        def unplug_now() -> None:
+            sim.bus.detach(0x62)
+
+        sim.at(20.0, unplug_now)
         sim.at(25.0, lambda: sim.bus.attach(0x62, sim.lidar))
 
     caplog.set_level("INFO")

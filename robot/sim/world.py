@@ -213,7 +213,11 @@ class World:
         inner = _cast_cylinder(o, d, cx, cy, trunk.canopy_inner_m, trunk.canopy_z0, trunk.height)
         crossing = np.isfinite(outer)
         entry = np.where(crossing, outer, 0.0)
-        path = np.where(crossing, np.where(np.isfinite(inner), inner, entry + 2 * trunk.canopy_outer_m) - entry, 0.0)
+        path = np.where(
+            crossing,
+            np.where(np.isfinite(inner), inner, entry + 2 * trunk.canopy_outer_m) - entry,
+            0.0,
+        )
         p_hit = 1.0 - np.exp(-trunk.canopy_density_per_m * np.clip(path, 0.0, None))
         rolls = self._rng.random(len(o))
         depth = self._rng.random(len(o))

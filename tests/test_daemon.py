@@ -1,0 +1,190 @@
+"""The daemon end to end: `robotd run` on the emulated robot, and a real viewer on its stream."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import math
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import websockets
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from robot.config import load_config
+from robot.daemon import Daemon
+from robot.sim.run import run_sim
+from robot.sim.scenarios import scenario
+from services.export import read_ply
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_robotd_run_on_the_emulated_robot_puts_every_point_on_the_true_surfaces(
+    tmp_path: Path,
+) -> None:
+    """The threaded, wall-clock path: drivers in worker threads, the body moved by a thread."""
+    config = tmp_path / "robotd.toml"
+    config.write_text(
+        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
+        "[sweep]\npan_from_deg = -40\npan_to_deg = 40\npan_step_deg = 20\n"
+        "tilt_from_deg = -10\ntilt_to_deg = 10\ntilt_step_deg = 10\nsamples = 5\n"
+        "[stream]\nenabled = false\n"
+    )
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "robot.cli",
+            "--config",
+            str(config),
+            "run",
+            "--once",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "15 points, 0 failed steps" in done.stdout
+    cloud = read_ply((out / "cloud.ply").read_bytes())
+    assert len(cloud) == 15  # every step of the sweep yields a point
+    # The emulated robot stands at the room scenario's first station, facing its centre.
+    room = scenario("room")
+    x0, y0 = room.stations[0]
+    xyz = np.column_stack([cloud["x"] + x0, cloud["y"] + y0, cloud["z"]]).astype(np.float64)
+    distance = room.world.distance_to_surfaces(xyz)
+    assert float(distance.max()) < 0.03, distance
+
+
+def _decoder(schema_b64: str, name: str) -> Any:
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+async def _view_points(
+    port: int, done: threading.Event, subscribed: threading.Event
+) -> list[tuple[float, float, float]]:
+    """A viewer: subscribe to /robotd/points and decode every PointCloud until the run ends."""
+    points: list[tuple[float, float, float]] = []
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == "foxglove.sdk.v1"
+        decoder = None
+        while not done.is_set():
+            try:
+                raw = await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                continue
+            except websockets.ConnectionClosed:
+                break
+            if isinstance(raw, str):
+                message = json.loads(raw)
+                if message.get("op") == "advertise":
+                    for channel in message["channels"]:
+                        if channel["topic"] == "/robotd/points":
+                            assert channel["schemaName"] == "foxglove.PointCloud"
+                            decoder = _decoder(channel["schema"], "foxglove.PointCloud")
+                            await ws.send(
+                                json.dumps(
+                                    {
+                                        "op": "subscribe",
+                                        "subscriptions": [{"id": 1, "channelId": channel["id"]}],
+                                    }
+                                )
+                            )
+                            subscribed.set()
+                continue
+            if raw[0] != 0x01 or decoder is None:  # 0x01: message data
+                continue
+            cloud = decoder.FromString(raw[1 + 4 + 8 :])
+            stride = cloud.point_stride
+            for i in range(0, len(cloud.data), stride):
+                points.append(struct.unpack_from("<fff", cloud.data, i))
+    return points
+
+
+def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> None:
+    base = load_config(None)
+    ports: list[int] = []
+    ready = threading.Event()
+    subscribed = threading.Event()
+    finished = threading.Event()
+
+    def hold_until_viewer(daemon: Daemon) -> None:
+        # Start the mission only once the viewer is subscribed.
+        original = daemon._mission
+
+        async def mission() -> None:
+            while daemon.stream is None:
+                await asyncio.sleep(0.01)
+            ports.append(daemon.stream.port)
+            ready.set()
+            # Simulated time would race ahead of the viewer: wait in real time.
+            await asyncio.to_thread(subscribed.wait, 20)
+            await asyncio.to_thread(time.sleep, 0.3)  # the server applies the subscription
+            await original()
+
+        daemon._mission = mission  # type: ignore[method-assign]
+
+    import dataclasses
+
+    base = dataclasses.replace(base, stream=dataclasses.replace(base.stream, port=0))
+    result: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            result["summary"] = run_sim(
+                base, "room", out_dir=tmp_path, short=True, on_daemon=hold_until_viewer
+            )
+        finally:
+            finished.set()
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    assert ready.wait(30)
+    received = asyncio.run(_view_points(ports[0], finished, subscribed))
+    worker.join(60)
+    cloud = read_ply((tmp_path / "cloud.ply").read_bytes())
+    written = {
+        (float(x), float(y), float(z))
+        for x, y, z in zip(cloud["x"], cloud["y"], cloud["z"], strict=True)
+    }
+    assert len(received) == len(cloud) == result["summary"]["points"]
+    assert set(received) == written
+
+
+def test_stream_refuses_a_non_loopback_bind_unless_configured(tmp_path: Path) -> None:
+    from robot.config import ConfigError
+
+    config = tmp_path / "robotd.toml"
+    config.write_text('[stream]\nhost = "0.0.0.0"\n')
+    with pytest.raises(ConfigError, match="not loopback"):
+        load_config(config)
+    config.write_text('[stream]\nhost = "0.0.0.0"\nallow_remote = true\n')
+    assert load_config(config).stream.allow_remote
+    from services.stream import LiveStream
+
+    with pytest.raises(ValueError, match="not loopback"):
+        LiveStream("0.0.0.0", 0)  # noqa: S104 - the refusal is what is tested
+
+
+def test_pose_message_orientation_is_the_yaw() -> None:
+    from services.stream import yaw_quaternion
+
+    assert yaw_quaternion(math.pi / 2) == pytest.approx((0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5)))
