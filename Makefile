@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
+# The simulated robot in the simulated room: three stations, a person walking by, outputs
+# in ./robotd-out/room-<time>/ (about a minute).
 run: $(STAMP)
-	$(BIN)/robotd check
+	$(BIN)/robotd sim --no-stream
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
@@ -28,6 +30,10 @@ lint: $(STAMP)
 
 check: $(STAMP)
 	$(BIN)/robotd check
+
+bench: $(STAMP)
+	$(BIN)/python bench/pipeline.py
+	$(BIN)/python bench/filters.py
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info

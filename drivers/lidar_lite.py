@@ -19,8 +19,9 @@ Protocol, as Garmin documents it for the v3 (hardware.md §1.6-1.7):
   Raspberry Pi's combined SMBus reads (``read_byte_data``, ``read_i2c_block_data``)
   send one, so they read zeros. This driver never uses them.
 * A measurement: write 0x04 (with receiver bias correction) or 0x03 (without) to
-  ACQ_COMMAND, poll STATUS until the busy bit clears (bounded in time), then read two
-  bytes from 0x8f (0x0f with the auto-increment bit). Garmin recommends bias correction
+  ACQ_COMMAND, poll STATUS until the busy bit clears (bounded in time), then read the
+  signal strength and the two distance bytes in one auto-increment read from 0x8e
+  (registers 0x0e, 0x0f, 0x10). Garmin recommends bias correction
   at the start of every 100 measurements: this driver uses it on measurements
   1, 101, 201, ...
 
@@ -228,15 +229,19 @@ class LidarLiteV3:
 
         return self._transfer(pointer_then_read)
 
-    def _read_two(self, register: int) -> tuple[int, int]:
-        def pointer_then_read() -> tuple[int, int]:
+    def _read_block(self, register: int, length: int) -> list[int]:
+        def pointer_then_read() -> list[int]:
             self._bus.write_byte(self.address, register | AUTO_INCREMENT)
-            msg = i2c_msg.read(self.address, 2)  # one message: START, addr+R, 2 bytes, STOP
+            msg = i2c_msg.read(self.address, length)  # one message: START, addr+R, bytes, STOP
             self._bus.i2c_rdwr(msg)
-            data = list(msg)  # type: ignore[call-overload]  # smbus2's stub mistypes __iter__
-            return data[0], data[1]
+            data: list[int] = list(msg)  # type: ignore[call-overload]  # smbus2's stub mistypes __iter__
+            return data
 
         return self._transfer(pointer_then_read)
+
+    def _read_two(self, register: int) -> tuple[int, int]:
+        high, low = self._read_block(register, 2)
+        return high, low
 
     def _bus_error(self, exc: _RetriesExhausted, doing: str) -> BusError:
         name = errno_codes.errorcode.get(exc.errno or 0, "unknown")
@@ -320,8 +325,9 @@ class LidarLiteV3:
                 reason = _status_problem(status)
                 if reason:
                     return self._failed(bias, reason, status)
-                high, low = self._read_two(FULL_DELAY_HIGH)
-                strength = self._read_byte(SIGNAL_STRENGTH)
+                # SIGNAL_STRENGTH (0x0e) and the distance (0x0f, 0x10) are contiguous: one
+                # pointer write and one 3-byte auto-increment read fetch all three.
+                strength, high, low = self._read_block(SIGNAL_STRENGTH, 3)
             except _RetriesExhausted as exc:
                 return self._failed(bias, f"bus error errno={exc.errno}", -1)
         self.consecutive_failures = 0

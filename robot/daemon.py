@@ -204,7 +204,8 @@ class Daemon:
             )
             return
         self._batch.append(point)
-        if len(self._batch) >= 20:
+        # Batches keep the viewer's load low; the age bound keeps its latency low.
+        if len(self._batch) >= 20 or point.stamp_ns - self._batch[0].stamp_ns >= 10_000_000:
             self._flush_batch()
 
     def _flush_batch(self) -> None:
@@ -297,7 +298,8 @@ class Daemon:
 
     async def _mission(self) -> None:
         cfg = self.config.sweep
-        await asyncio.wait_for(self.pose.ready.wait(), 30.0)
+        async with asyncio.timeout(30.0):
+            await self.pose.ready.wait()
         if (
             cfg.calibrate_compass == "if-missing"
             and self.robot.compass is not None

@@ -209,7 +209,8 @@ class SweepService:
     async def _wait_for_next_frame(self) -> None:
         self.gate.changed.clear()
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.gate.changed.wait(), 2.0)
+            async with asyncio.timeout(2.0):
+                await self.gate.changed.wait()
 
     async def _measure(
         self, index: int, pan: float, tilt: float, samples: int, station: int

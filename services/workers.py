@@ -47,7 +47,11 @@ class DeviceWorker:
             loop = asyncio.get_running_loop()
             future = loop.run_in_executor(self._executor, fn, *args)
             try:
-                return await asyncio.wait_for(future, self.timeout_s)
+                # Not asyncio.wait_for: on 3.11 it can swallow a cancellation that arrives as
+                # the call completes (gh-86296), and a task that ignores its cancel hangs the
+                # daemon's shutdown.
+                async with asyncio.timeout(self.timeout_s):
+                    return await future
             except TimeoutError:
                 raise SensorTimeout(
                     f"{self.name} worker: call did not return within {self.timeout_s:g} s",

@@ -34,7 +34,7 @@ def test_gate_pauses_after_k_frames_and_resumes_after_t_seconds_of_stillness() -
     gate = MotionGate(pause_after_frames=2, resume_after_s=1.0)
     assert gate.state is GateState.UNKNOWN and not gate.allows_measuring
     t = 0.0
-    for _ in range(12):  # warm-up: still for a second
+    for _ in range(13):  # warm-up: two agreeing frames, then still for a second
         gate.frame(scene, t)
         t += 0.1
     assert gate.state is GateState.OPEN

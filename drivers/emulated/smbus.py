@@ -159,7 +159,9 @@ class EmulatedSMBus:
             hook(address)
         self.transactions[address] += 1
         faults = self.faults
-        if faults.addresses is None or address in faults.addresses:
+        if (faults.nack_probability or faults.eio_probability) and (
+            faults.addresses is None or address in faults.addresses
+        ):
             roll = self._rng.random()
             if roll < faults.nack_probability:
                 self.injected[errno.EREMOTEIO] += 1
