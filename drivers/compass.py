@@ -315,40 +315,25 @@ def probe_compass(
     :raises SensorNotFound: neither chip answers with its identification.
     """
     found: list[str] = []
-    if chip in ("auto", "hmc5883l"):
-        hmc = HMC5883L(
-            bus,
-            declination_deg=declination_deg,
-            calibration=calibration,
-            lock=lock,
-            timing=timing,
+    candidates: list[tuple[str, type[HMC5883L] | type[QMC5883L], object]] = [
+        ("hmc5883l", HMC5883L, HMC_IDENTIFICATION),
+        ("qmc5883l", QMC5883L, 0xFF),
+    ]
+    for name, cls, expected in candidates:
+        if chip not in ("auto", name):
+            continue
+        driver = cls(
+            bus, declination_deg=declination_deg, calibration=calibration, lock=lock, timing=timing
         )
         try:
-            ident = hmc.identify()
+            ident = driver.identify()
         except OSError as exc:
-            found.append(f"0x1e: errno {exc.errno}")
-        else:
-            if ident == HMC_IDENTIFICATION:
-                hmc.configure()
-                return hmc
-            found.append(f"0x1e answers id {ident!r}, not 'H43'")
-    if chip in ("auto", "qmc5883l"):
-        qmc = QMC5883L(
-            bus,
-            declination_deg=declination_deg,
-            calibration=calibration,
-            lock=lock,
-            timing=timing,
-        )
-        try:
-            ident_byte = qmc.identify()
-        except OSError as exc:
-            found.append(f"0x0d: errno {exc.errno}")
-        else:
-            if ident_byte == 0xFF:
-                qmc.configure()
-                return qmc
-            found.append(f"0x0d answers chip id {ident_byte:#04x}, not 0xff")
+            found.append(f"{driver.address:#04x}: errno {exc.errno}")
+            continue
+        if ident == expected:
+            driver.configure()
+            return driver
+        found.append(f"{driver.address:#04x} answers id {ident!r}, not {expected!r} ({cls.chip})")
     try:
         bus.read_byte_data(QMC5883P_ADDRESS, 0x00)
     except OSError:

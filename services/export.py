@@ -29,6 +29,20 @@ from services.geo import GeoAnchor, enu_to_geodetic
 Array = np.ndarray[Any, Any]
 
 
+#: One vertex of cloud.ply.
+PLY_RECORD = np.dtype(
+    [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("red", "u1"),
+        ("green", "u1"),
+        ("blue", "u1"),
+        ("station", "u1"),
+    ]
+)
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -63,17 +77,7 @@ def ply_bytes(xyz: Any, rgb: Any, station: Any) -> bytes:
     p = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     c = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
     s = np.asarray(station, dtype=np.uint8).reshape(-1)
-    record = np.dtype(
-        [
-            ("x", "<f4"),
-            ("y", "<f4"),
-            ("z", "<f4"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-            ("station", "u1"),
-        ]
-    )
+    record = PLY_RECORD
     table = np.empty(len(p), dtype=record)
     table["x"], table["y"], table["z"] = p[:, 0], p[:, 1], p[:, 2]
     table["red"], table["green"], table["blue"] = c[:, 0], c[:, 1], c[:, 2]
@@ -94,17 +98,7 @@ def read_ply(data: bytes) -> Array:
     count = int(
         next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex"))
     )
-    record = np.dtype(
-        [
-            ("x", "<f4"),
-            ("y", "<f4"),
-            ("z", "<f4"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-            ("station", "u1"),
-        ]
-    )
+    record = PLY_RECORD
     return np.frombuffer(data[end:], dtype=record, count=count)
 
 

@@ -49,6 +49,10 @@ class _CompassEmulator(I2CDevice):
         self.present = present
         self._rng = random.Random(seed)
         self.samples = 0
+        self.power_on()
+
+    def power_on(self) -> None:
+        """The chip's register contents at power-up."""
 
     def check_ready(self) -> None:
         if not self.present:
@@ -65,15 +69,7 @@ class _CompassEmulator(I2CDevice):
 class HMC5883LEmulator(_CompassEmulator):
     """HMC5883L at 0x1E. A new sample is latched when the pointer is set to the data start."""
 
-    def __init__(
-        self,
-        field_at: Callable[[], Field],
-        *,
-        noise_ut: float = 0.0,
-        present: bool = True,
-        seed: int = 0,
-    ) -> None:
-        super().__init__(field_at, noise_ut=noise_ut, present=present, seed=seed)
+    def power_on(self) -> None:
         self.registers[0x00], self.registers[HMC_CRB], self.registers[HMC_MR] = 0x10, 0x20, 0x01
         self.registers[HMC_ID : HMC_ID + 3] = HMC_IDENTIFICATION
         self.registers[HMC_SR] = 0x01
@@ -103,15 +99,7 @@ class HMC5883LEmulator(_CompassEmulator):
 class QMC5883LEmulator(_CompassEmulator):
     """QMC5883L at 0x0D. A new sample is latched when the status register is read."""
 
-    def __init__(
-        self,
-        field_at: Callable[[], Field],
-        *,
-        noise_ut: float = 0.0,
-        present: bool = True,
-        seed: int = 0,
-    ) -> None:
-        super().__init__(field_at, noise_ut=noise_ut, present=present, seed=seed)
+    def power_on(self) -> None:
         self.registers[QMC_CHIP_ID] = 0xFF
 
     def next_register(self, register: int) -> int:
