@@ -201,12 +201,12 @@ class LidarLiteV3:
 
     # ----------------------------------------------------------------- bus primitives
 
-    def _transfer(self, operation: Callable[[], _T]) -> _T:
+    def _transfer(self, operation: Callable[..., _T], *args: int) -> _T:
         """Run one bus operation, retrying transient errno with backoff."""
         last_errno: int | None = None
         for attempt in range(self.retries + 1):
             try:
-                return operation()
+                return operation(*args)
             except OSError as exc:
                 last_errno = exc.errno
                 self.bus_errors[exc.errno if exc.errno is not None else -1] += 1
@@ -217,17 +217,17 @@ class LidarLiteV3:
         raise _RetriesExhausted(last_errno)  # pragma: no cover - loop always returns or raises
 
     def _write(self, register: int, value: int) -> None:
-        self._transfer(lambda: self._bus.write_byte_data(self.address, register, value))
+        self._transfer(self._bus.write_byte_data, self.address, register, value)
         if self.write_settle_s:
             self.timing.sleep(self.write_settle_s)
 
-    def _read_byte(self, register: int) -> int:
-        def pointer_then_read() -> int:
-            # Two transactions, STOP between: never read_byte_data (repeated start).
-            self._bus.write_byte(self.address, register)
-            return self._bus.read_byte(self.address)
+    def _pointer_then_read_byte(self, register: int) -> int:
+        # Two transactions, STOP between: never read_byte_data (repeated start).
+        self._bus.write_byte(self.address, register)
+        return self._bus.read_byte(self.address)
 
-        return self._transfer(pointer_then_read)
+    def _read_byte(self, register: int) -> int:
+        return self._transfer(self._pointer_then_read_byte, register)
 
     def _read_block(self, register: int, length: int) -> list[int]:
         def pointer_then_read() -> list[int]:

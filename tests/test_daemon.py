@@ -188,3 +188,37 @@ def test_pose_message_orientation_is_the_yaw() -> None:
     from services.stream import yaw_quaternion
 
     assert yaw_quaternion(math.pi / 2) == pytest.approx((0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5)))
+
+
+def test_sigterm_mid_sweep_stops_cleanly_within_3_s_with_outputs_written(tmp_path: Path) -> None:
+    import signal
+
+    config = tmp_path / "robotd.toml"
+    config.write_text(
+        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
+        "[sweep]\npan_step_deg = 5\ntilt_from_deg = 0\ntilt_to_deg = 20\ntilt_step_deg = 5\nsamples = 10\n"
+        "[stream]\nenabled = false\n"
+    )
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    assert process.stderr is not None
+    deadline = time.monotonic() + 60
+    for line in process.stderr:  # wait until it is sweeping
+        if "sweep start" in line or time.monotonic() > deadline:
+            break
+    time.sleep(1.0)
+    sent = time.monotonic()
+    process.send_signal(signal.SIGTERM)
+    stdout, stderr = process.communicate(timeout=10)
+    took = time.monotonic() - sent
+    assert process.returncode == 0, stderr[-2000:]
+    assert took < 3.0
+    cloud = read_ply((out / "cloud.ply").read_bytes())
+    assert 0 < len(cloud) < 37 * 5  # measured up to the signal, not the whole sweep
+    assert "points" in stdout

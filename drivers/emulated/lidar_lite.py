@@ -115,8 +115,12 @@ class LidarLiteEmulator(I2CDevice):
         return 0 if self.unhealthy else STATUS_HEALTHY
 
     def check_ready(self) -> None:
-        if not self.present or self._clock() < self._ready_at:
+        if not self.present:
             raise nack()
+        if self._ready_at:  # powering up or resetting: NACK until the time comes
+            if self._clock() < self._ready_at:
+                raise nack()
+            self._ready_at = 0.0
 
     def on_register_write(self, register: int, value: int) -> None:
         if register != ACQ_COMMAND:
@@ -156,7 +160,9 @@ class LidarLiteEmulator(I2CDevice):
         self.registers[SIGNAL_STRENGTH] = strength
         self._last_cm = centimetres
         self.registers[STATUS] = status
-        self._busy_until = self._clock() + self.acquisition_time_s
+        self._busy_until = (
+            self._clock() + self.acquisition_time_s if self.acquisition_time_s else 0.0
+        )
         self._polls_left = self.busy_polls
 
     def on_register_read(self, register: int) -> int:
@@ -165,7 +171,7 @@ class LidarLiteEmulator(I2CDevice):
             if self._polls_left > 0:
                 self._polls_left -= 1
                 busy = True
-            if self._clock() < self._busy_until:
+            if self._busy_until and self._clock() < self._busy_until:
                 busy = True
             return self.registers[STATUS] | (STATUS_BUSY if busy else 0)
         return self.registers[register]
