@@ -24,11 +24,8 @@ import asyncio
 import json
 import math
 import statistics
-import struct
 import threading
 import time
-
-import websockets
 
 from drivers.emulated.lidar_lite import LidarLiteEmulator
 from drivers.emulated.smbus import EmulatedSMBus
@@ -40,6 +37,7 @@ from services.filters import make_filter
 from services.geometry import robot_frame_points, robot_to_world
 from services.messages import SweepPoint
 from services.stream import LiveStream
+from services.viewer import view
 
 LIDAR_MAX_HZ = 500.0
 LIDAR_TYPICAL_HZ = 270.0
@@ -105,33 +103,13 @@ class Pipeline:
         return len(readings)
 
 
-async def _viewer(
+def _viewer(
     port: int, latencies: list[float], stop: threading.Event, subscribed: threading.Event
 ) -> None:
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:  # type: ignore[list-item]
-        while not stop.is_set():
-            try:
-                raw = await asyncio.wait_for(ws.recv(), 0.2)
-            except TimeoutError:
-                continue
-            if isinstance(raw, str):
-                message = json.loads(raw)
-                if message.get("op") == "advertise":
-                    for channel in message["channels"]:
-                        if channel["topic"] == "/robotd/points":
-                            await ws.send(
-                                json.dumps(
-                                    {
-                                        "op": "subscribe",
-                                        "subscriptions": [{"id": 1, "channelId": channel["id"]}],
-                                    }
-                                )
-                            )
-                            subscribed.set()
-                continue
-            if raw[0] == 0x01:
-                (log_time,) = struct.unpack_from("<Q", raw, 5)  # the batch's last step
-                latencies.append((time.monotonic_ns() - log_time) / 1e6)
+    def on_message(log_time: int, _payload: bytes, _channel: dict[str, object]) -> None:
+        latencies.append((time.monotonic_ns() - log_time) / 1e6)  # log time: the batch's last step
+
+    asyncio.run(view(port, "/robotd/points", on_message, stop, subscribed))
 
 
 def main() -> None:
@@ -143,7 +121,7 @@ def main() -> None:
     latencies: list[float] = []
     stop, subscribed = threading.Event(), threading.Event()
     viewer = threading.Thread(
-        target=lambda: asyncio.run(_viewer(stream.port, latencies, stop, subscribed)), daemon=True
+        target=_viewer, args=(stream.port, latencies, stop, subscribed), daemon=True
     )
     viewer.start()
     subscribed.wait(10)

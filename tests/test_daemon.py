@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import base64
-import json
 import math
 import struct
 import subprocess
@@ -16,14 +14,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-import websockets
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from robot.config import load_config
 from robot.daemon import Daemon
 from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
 from services.export import read_ply
+from services.viewer import protobuf_decoder, view
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,52 +67,22 @@ def test_robotd_run_on_the_emulated_robot_puts_every_point_on_the_true_surfaces(
     assert float(distance.max()) < 0.03, distance
 
 
-def _decoder(schema_b64: str, name: str) -> Any:
-    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
-    pool = descriptor_pool.DescriptorPool()
-    for file in files.file:
-        pool.Add(file)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
-
-
-async def _view_points(
+def _view_points(
     port: int, done: threading.Event, subscribed: threading.Event
 ) -> list[tuple[float, float, float]]:
-    """A viewer: subscribe to /robotd/points and decode every PointCloud until the run ends."""
+    """A real viewer: subscribe to /robotd/points and decode every PointCloud."""
     points: list[tuple[float, float, float]] = []
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:  # type: ignore[list-item]
-        assert ws.subprotocol == "foxglove.sdk.v1"
-        decoder = None
-        while not done.is_set():
-            try:
-                raw = await asyncio.wait_for(ws.recv(), 0.5)
-            except TimeoutError:
-                continue
-            except websockets.ConnectionClosed:
-                break
-            if isinstance(raw, str):
-                message = json.loads(raw)
-                if message.get("op") == "advertise":
-                    for channel in message["channels"]:
-                        if channel["topic"] == "/robotd/points":
-                            assert channel["schemaName"] == "foxglove.PointCloud"
-                            decoder = _decoder(channel["schema"], "foxglove.PointCloud")
-                            await ws.send(
-                                json.dumps(
-                                    {
-                                        "op": "subscribe",
-                                        "subscriptions": [{"id": 1, "channelId": channel["id"]}],
-                                    }
-                                )
-                            )
-                            subscribed.set()
-                continue
-            if raw[0] != 0x01 or decoder is None:  # 0x01: message data
-                continue
-            cloud = decoder.FromString(raw[1 + 4 + 8 :])
-            stride = cloud.point_stride
-            for i in range(0, len(cloud.data), stride):
-                points.append(struct.unpack_from("<fff", cloud.data, i))
+    decoders: dict[str, Any] = {}
+
+    def on_message(_log_time: int, payload: bytes, channel: dict[str, Any]) -> None:
+        assert channel["schemaName"] == "foxglove.PointCloud"
+        if "cloud" not in decoders:
+            decoders["cloud"] = protobuf_decoder(channel["schema"], "foxglove.PointCloud")
+        cloud = decoders["cloud"].FromString(payload)
+        for i in range(0, len(cloud.data), cloud.point_stride):
+            points.append(struct.unpack_from("<fff", cloud.data, i))
+
+    asyncio.run(view(port, "/robotd/points", on_message, done, subscribed))
     return points
 
 
@@ -158,7 +125,7 @@ def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> Non
     worker = threading.Thread(target=run)
     worker.start()
     assert ready.wait(30)
-    received = asyncio.run(_view_points(ports[0], finished, subscribed))
+    received = _view_points(ports[0], finished, subscribed)
     worker.join(60)
     cloud = read_ply((tmp_path / "cloud.ply").read_bytes())
     written = {

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import selectors
-import threading
 from typing import Any
+
+from drivers.emulated.timing import ManualTiming
 
 
 class _JumpingSelector(selectors.DefaultSelector):
@@ -51,8 +52,9 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             self._now += seconds
 
 
-class VirtualTiming:
-    """:class:`drivers.timing.Timing` on a :class:`VirtualTimeLoop`'s clock."""
+class VirtualTiming(ManualTiming):
+    """:class:`drivers.timing.Timing` on a :class:`VirtualTimeLoop`'s clock (``wait`` as
+    :class:`ManualTiming`'s: an unset event costs its whole timeout)."""
 
     def __init__(self, loop: VirtualTimeLoop) -> None:
         self.loop = loop
@@ -62,9 +64,3 @@ class VirtualTiming:
 
     def sleep(self, seconds: float) -> None:
         self.loop.advance(seconds)
-
-    def wait(self, event: threading.Event, timeout: float) -> bool:
-        if event.is_set():
-            return True
-        self.loop.advance(timeout)
-        return event.is_set()
