@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -156,6 +157,18 @@ def _dispatch(args: argparse.Namespace) -> int:
         )
         print(_summary_text(summary))
         return EXIT_OK
+    if (
+        args.command == "run"
+        and config.robot.hardware == "pi"
+        and os.geteuid() == 0
+        and not config.robot.allow_root
+    ):
+        print(
+            "robotd: refusing to run as root on the robot: run it as the robotd user "
+            "(groups i2c gpio dialout video), or set [robot] allow_root = true",
+            file=sys.stderr,
+        )
+        return EXIT_CONFIG
     from robot.hardware import build_robot
 
     robot = build_robot(config)

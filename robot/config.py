@@ -86,6 +86,9 @@ class RobotSection:
     #: Calibration and recordings. Empty: $STATE_DIRECTORY (systemd), else
     #: $XDG_STATE_HOME/robotd, else ~/.local/state/robotd.
     state_dir: str = ""
+    #: The daemon on real hardware refuses to run as root unless this is true (it needs
+    #: only the groups i2c, gpio, dialout and video).
+    allow_root: bool = False
 
 
 @dataclass(frozen=True)

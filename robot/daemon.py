@@ -28,6 +28,7 @@ import numpy as np
 from drivers.errors import SensorError
 from robot.config import Config
 from robot.hardware import Robot, calibration_path
+from robot.notify import Notifier, watchdog_period_s
 from services.export import (
     atomic_write,
     cloud_pictures,
@@ -279,6 +280,40 @@ class Daemon:
                     next_status = now + 1.0
             await asyncio.sleep(0.1)
 
+    def status_line(self) -> str:
+        """One line for ``systemctl status``."""
+        s = self.status()
+        rate = s["points"] / max(1e-9, time.monotonic() - self._started_wall)
+        return (
+            f"station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
+            f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
+            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']}"
+        )
+
+    def making_progress(self, period_s: float) -> bool:
+        """For the watchdog: the loop runs, and no bus worker is stuck in one call."""
+        now = time.monotonic()
+        stuck = [
+            w.name
+            for w in (self.i2c, self.serial, self.camera_worker)
+            if w.busy and now - w.last_progress_s > 2 * period_s
+        ]
+        if stuck:
+            log.error("watchdog withheld: worker stuck workers=%s", ",".join(stuck))
+        return not stuck
+
+    async def _supervise(self, notifier: Notifier) -> None:
+        period = watchdog_period_s()
+        loop = asyncio.get_running_loop()
+        next_status = loop.time()
+        while True:
+            if period is not None and self.making_progress(period):
+                notifier.watchdog()
+            if loop.time() >= next_status:
+                notifier.status(self.status_line())
+                next_status = loop.time() + 1.0
+            await asyncio.sleep(min(period or 1.0, 1.0))
+
     def status(self) -> dict[str, Any]:
         done, total = self.sweeper.progress
         gate = self.gate.gate
@@ -388,6 +423,10 @@ class Daemon:
                     group.create_task(self._publish(), name="publish"),
                 ]
                 tasks += [group.create_task(coro, name=name) for name, coro in (background or [])]
+                notifier = Notifier()
+                tasks.append(group.create_task(self._supervise(notifier), name="supervise"))
+                # Configuration read, devices open (or known missing), stream listening.
+                notifier.ready(self.status_line())
                 mission = group.create_task(self._mission(), name="mission")
                 stopper = group.create_task(stop.wait(), name="stop")
                 done, _ = await asyncio.wait(
@@ -406,6 +445,7 @@ class Daemon:
                 log.error("service failed error=%s", exc)
             raise
         finally:
+            Notifier().stopping()
             for sig in installed:
                 loop.remove_signal_handler(sig)
             self.guard.stop()

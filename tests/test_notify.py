@@ -1,0 +1,171 @@
+"""systemd integration: the notify protocol from the real daemon process, and the unit file."""
+
+from __future__ import annotations
+
+import configparser
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from robot.notify import Notifier, watchdog_period_s
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_notify_reaches_a_path_socket_and_an_abstract_socket(tmp_path: Path) -> None:
+    path = tmp_path / "notify.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as server:
+        server.bind(str(path))
+        assert Notifier(str(path)).ready("warming up")
+        assert server.recv(4096) == b"READY=1\nSTATUS=warming up"
+    name = f"robotd-test-{os.getpid()}"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as server:
+        server.bind("\0" + name)
+        assert Notifier("@" + name).stopping()
+        assert server.recv(4096) == b"STOPPING=1"
+
+
+def test_without_notify_socket_nothing_happens_and_errors_do_not_raise(tmp_path: Path) -> None:
+    assert not Notifier("").watchdog()
+    assert not Notifier(str(tmp_path / "nobody-listens.sock")).watchdog()
+
+
+def test_watchdog_period_is_half_the_timeout_and_only_for_us(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("WATCHDOG_USEC", "20000000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    assert watchdog_period_s() == 10.0
+    monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
+    assert watchdog_period_s() == 10.0
+    monkeypatch.setenv("WATCHDOG_PID", "1")
+    assert watchdog_period_s() is None
+    monkeypatch.delenv("WATCHDOG_USEC")
+    assert watchdog_period_s() is None
+
+
+def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: Path) -> None:
+    config = tmp_path / "robotd.toml"
+    config.write_text(
+        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
+        "[sweep]\npan_step_deg = 5\ntilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 5\n"
+        "[stream]\nport = 0\n"
+    )
+    path = tmp_path / "notify.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(path))
+    server.settimeout(0.2)
+    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")
+    env.pop("WATCHDOG_PID", None)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "robot.cli",
+            "--config",
+            str(config),
+            "run",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    messages: list[str] = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and sum(m == "WATCHDOG=1" for m in messages) < 4:
+            try:
+                messages.append(server.recv(4096).decode())
+            except TimeoutError:
+                continue
+        assert any(m.startswith("READY=1") for m in messages), messages
+        assert any(m.startswith("STATUS=station") for m in messages), messages
+        assert sum(m == "WATCHDOG=1" for m in messages) >= 4
+        sent = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=10)
+        took = time.monotonic() - sent
+        while True:
+            try:
+                messages.append(server.recv(4096).decode())
+            except TimeoutError:
+                break
+    finally:
+        if process.poll() is None:
+            process.kill()
+        server.close()
+    assert process.returncode == 0
+    assert took < 3.0
+    assert "STOPPING=1" in messages
+    assert (tmp_path / "out" / "cloud.ply").exists()
+
+
+def test_unit_file_has_the_directives_an_operator_relies_on() -> None:
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]
+    text = (ROOT / "systemd" / "robotd.service").read_text()
+    unit.read_string(text)
+    service = unit["Service"]
+    assert service["Type"] == "notify"
+    assert int(service["WatchdogSec"]) > 0
+    assert service["Restart"] == "on-failure" and int(service["RestartSec"]) >= 1
+    assert service["RestartPreventExitStatus"] == "2"  # bad config: do not restart-loop
+    assert unit["Unit"]["StartLimitBurst"]
+    assert set(service["SupplementaryGroups"].split()) == {"i2c", "gpio", "dialout", "video"}
+    assert service["StateDirectory"] == service["ConfigurationDirectory"] == "robotd"
+    assert service["User"] == "robotd"
+    assert service["DevicePolicy"] == "closed" and service["ProtectSystem"] == "strict"
+    assert service["NoNewPrivileges"] == "yes" and service["PrivateTmp"] == "yes"
+    assert "PrivateDevices" not in service  # it would hide /dev/i2c-1, /dev/gpiochip*, ...
+    allowed = [
+        line.split("=", 1)[1] for line in text.splitlines() if line.startswith("DeviceAllow=")
+    ]
+    for device in ("/dev/i2c-1", "char-gpiochip", "/dev/serial0", "char-video4linux"):
+        assert any(entry.startswith(device) for entry in allowed), device
+    assert service["RestrictAddressFamilies"].split() == ["AF_UNIX", "AF_INET", "AF_INET6"]
+
+
+def test_systemd_analyze_verify_is_clean_where_it_exists() -> None:
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip(
+            "systemd-analyze is not installed here: unit checked by the directive test only"
+        )
+    done = subprocess.run(
+        [tool, "verify", str(ROOT / "systemd" / "robotd.service")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    problems = [
+        line
+        for line in done.stderr.splitlines()
+        if "robotd.service" in line and "Command" not in line
+    ]
+    assert not problems, done.stderr
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="checks the refusal, which applies to root only")
+def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> None:
+    config = tmp_path / "robotd.toml"
+    config.write_text('[robot]\nhardware = "pi"\n')
+    done = subprocess.run(
+        [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--once"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert "refusing to run as root" in done.stderr
