@@ -12,7 +12,7 @@ Figures (JSON, then a table):
   maximum (goal: 40x, so a Raspberry Pi, several times slower, keeps up with headroom);
 * the share of one core used when paced at the sensor's real 270 Hz;
 * measurement-to-viewer latency at 270 Hz, p50 and p99 (goal: p99 under 20 ms): from the
-  last sample of a step to the viewer having decoded its point.
+  last sample of the oldest step in each message to the viewer having received it.
 
     .venv/bin/python bench/pipeline.py [--seconds S] [--samples N]
 """
@@ -34,7 +34,7 @@ from robot.config import Config
 from robot.daemon import head_geometry
 from services.export import distance_colours
 from services.filters import make_filter
-from services.geometry import robot_frame_points, robot_to_world
+from services.geometry import world_point
 from services.messages import SweepPoint
 from services.stream import LiveStream
 from services.viewer import view
@@ -61,6 +61,7 @@ class Pipeline:
         self.stream = stream
         self.batch: list[SweepPoint] = []
         self.step = 0
+        self.last_flush_ns = 0
 
     def run_step(self) -> int:
         """One step; returns the measurements taken."""
@@ -69,9 +70,7 @@ class Pipeline:
         good = [r.distance_m for r in readings if r.distance_m is not None]
         distance = self.filter.estimate(good)
         pan, tilt = (self.step % 181) - 90.0, 10.0
-        world = robot_to_world(
-            robot_frame_points([distance], [pan], [tilt], self.head), 0.5, 0.2, 0.3
-        )[0]
+        world = world_point(distance, pan, tilt, self.head, 0.5, 0.2, 0.3)
         stamp = time.monotonic_ns()
         x, y, z = (float(v) for v in world)
         point = SweepPoint(
@@ -93,12 +92,13 @@ class Pipeline:
         )
         self.step += 1
         self.batch.append(point)
-        if len(self.batch) >= 20 or stamp - self.batch[0].stamp_ns >= 10_000_000:
+        if len(self.batch) >= 20 or stamp - self.last_flush_ns >= 10_000_000:
             self.stream.publish_points(
                 self.batch,
                 distance_colours([p.range_m for p in self.batch], 8.0),
-                self.batch[-1].stamp_ns,
+                self.batch[0].stamp_ns,
             )
+            self.last_flush_ns = stamp
             self.batch = []
         return len(readings)
 
@@ -107,7 +107,7 @@ def _viewer(
     port: int, latencies: list[float], stop: threading.Event, subscribed: threading.Event
 ) -> None:
     def on_message(log_time: int, _payload: bytes, _channel: dict[str, object]) -> None:
-        latencies.append((time.monotonic_ns() - log_time) / 1e6)  # log time: the batch's last step
+        latencies.append((time.monotonic_ns() - log_time) / 1e6)  # log time: the oldest point
 
     asyncio.run(view(port, "/robotd/points", on_message, stop, subscribed))
 
@@ -137,7 +137,8 @@ def main() -> None:
     full_rate = measurements / wall
     full_cpu = (time.process_time() - cpu0) / wall
 
-    # Paced at the sensor's typical rate.
+    # Paced at the sensor's typical rate, once the viewer has drained the full-speed backlog.
+    time.sleep(1.0)
     latencies.clear()
     step_period = args.samples / LIDAR_TYPICAL_HZ
     start = time.perf_counter()

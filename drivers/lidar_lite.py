@@ -42,7 +42,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from smbus2 import i2c_msg
 
@@ -107,7 +107,7 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class LidarReading:
     """One measurement.
 
@@ -188,6 +188,7 @@ class LidarLiteV3:
         self.poll_interval_s = poll_interval_s
         self._lock = lock if lock is not None else threading.RLock()
         self.timing = timing
+        self._messages: dict[int, Any] = {}
         #: Measurements attempted so far (the bias-correction cadence counts these).
         self.measurements = 0
         #: Measurements that gave no distance, in a row; reset by a good one.
@@ -203,18 +204,26 @@ class LidarLiteV3:
 
     def _transfer(self, operation: Callable[..., _T], *args: int) -> _T:
         """Run one bus operation, retrying transient errno with backoff."""
-        last_errno: int | None = None
+        try:
+            return operation(*args)  # the common case, kept cheap: five of these per measurement
+        except OSError as exc:
+            return self._retry(operation, args, exc)
+
+    def _retry(self, operation: Callable[..., _T], args: tuple[int, ...], first: OSError) -> _T:
+        """After a failed transfer: count it, and retry transient errno with backoff."""
+        error = first
         for attempt in range(self.retries + 1):
-            try:
-                return operation(*args)
-            except OSError as exc:
-                last_errno = exc.errno
-                self.bus_errors[exc.errno if exc.errno is not None else -1] += 1
-                if exc.errno not in RETRYABLE_ERRNOS or attempt == self.retries:
-                    raise _RetriesExhausted(exc.errno) from exc
-                self.retried += 1
-                self.timing.sleep(self.backoff_s * (2**attempt))
-        raise _RetriesExhausted(last_errno)  # pragma: no cover - loop always returns or raises
+            if attempt:
+                try:
+                    return operation(*args)
+                except OSError as again:
+                    error = again
+            self.bus_errors[error.errno if error.errno is not None else -1] += 1
+            if error.errno not in RETRYABLE_ERRNOS or attempt == self.retries:
+                raise _RetriesExhausted(error.errno) from error
+            self.retried += 1
+            self.timing.sleep(self.backoff_s * (2**attempt))
+        raise _RetriesExhausted(error.errno)  # pragma: no cover - the loop returns or raises
 
     def _write(self, register: int, value: int) -> None:
         self._transfer(self._bus.write_byte_data, self.address, register, value)
@@ -229,15 +238,17 @@ class LidarLiteV3:
     def _read_byte(self, register: int) -> int:
         return self._transfer(self._pointer_then_read_byte, register)
 
-    def _read_block(self, register: int, length: int) -> list[int]:
-        def pointer_then_read() -> list[int]:
-            self._bus.write_byte(self.address, register | AUTO_INCREMENT)
-            msg = i2c_msg.read(self.address, length)  # one message: START, addr+R, bytes, STOP
-            self._bus.i2c_rdwr(msg)
-            data: list[int] = list(msg)  # type: ignore[call-overload]  # smbus2's stub mistypes __iter__
-            return data
+    def _pointer_then_read_block(self, register: int, length: int) -> bytes:
+        self._bus.write_byte(self.address, register | AUTO_INCREMENT)
+        msg = self._messages.get(length)
+        if msg is None:
+            # One message: START, addr+R, bytes, STOP. Reused: the lock serialises its use.
+            msg = self._messages[length] = i2c_msg.read(self.address, length)
+        self._bus.i2c_rdwr(msg)
+        return bytes(msg)
 
-        return self._transfer(pointer_then_read)
+    def _read_block(self, register: int, length: int) -> bytes:
+        return self._transfer(self._pointer_then_read_block, register, length)
 
     def _read_two(self, register: int) -> tuple[int, int]:
         high, low = self._read_block(register, 2)
@@ -340,6 +351,9 @@ class LidarLiteV3:
         )
 
     def _wait_not_busy(self) -> int:
+        status = self._read_byte(STATUS)
+        if not status & STATUS_BUSY:
+            return status
         deadline = self.timing.monotonic() + self.busy_timeout_s
         while True:
             status = self._read_byte(STATUS)

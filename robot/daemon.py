@@ -174,6 +174,7 @@ class Daemon:
         self._fixes_published = 0
         self._moves_seen = 0
         self._index: dict[tuple[int, int], int] = {}
+        self._last_flush_ns = 0
 
     def _robot_moving(self) -> bool:
         """Whether the robot moves now or has moved since the previous camera frame."""
@@ -205,14 +206,18 @@ class Daemon:
             )
             return
         self._batch.append(point)
-        # Batches keep the viewer's load low; the age bound keeps its latency low.
-        if len(self._batch) >= 20 or point.stamp_ns - self._batch[0].stamp_ns >= 10_000_000:
+        # Batches keep the viewer's load low at high rates (at most 20 points, 10 ms); at a
+        # sweep's usual pace every point goes out at once.
+        if len(self._batch) >= 20 or point.stamp_ns - self._last_flush_ns >= 10_000_000:
             self._flush_batch()
 
     def _flush_batch(self) -> None:
         if self.stream is not None and self._batch:
             colours = distance_colours([p.range_m for p in self._batch], COLOUR_RANGE_M)
-            self.stream.publish_points(self._batch, colours, self._batch[-1].stamp_ns)
+            # Stamped with the oldest point: a viewer's latency counts from it.
+            self.stream.publish_points(self._batch, colours, self._batch[0].stamp_ns)
+        if self._batch:
+            self._last_flush_ns = self._batch[-1].stamp_ns
         self._batch = []
 
     # ---------------------------------------------------------------- outputs

@@ -63,13 +63,20 @@ def atomic_write(path: Path, data: bytes) -> None:
         os.close(dir_fd)
 
 
+#: OpenCV's JET colour map as an RGB lookup table (applyColorMap rebuilds it every call).
+_JET_RGB = (
+    cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_JET)
+    .reshape(256, 3)[:, ::-1]
+    .copy()
+)
+
+
 def distance_colours(distances: Any, max_m: float | None = None) -> Array:
     """RGB uint8 (N, 3): near blue through green to far red (OpenCV's JET map)."""
     d = np.asarray(distances, dtype=np.float64)
     top = max_m if max_m is not None else (float(np.percentile(d, 98)) if len(d) else 1.0)
     scaled = np.clip(d / max(top, 1e-6) * 255.0, 0, 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(scaled.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
-    result: Array = bgr[:, ::-1].copy()
+    result: Array = _JET_RGB[scaled]
     return result
 
 

@@ -19,6 +19,7 @@ Everything is vectorised over arrays of steps.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,6 +73,31 @@ def robot_frame_points(
     # Pan about z.
     px, py, pz = head.pan_axis_m
     return np.stack([px + forward * np.cos(theta), py + forward * np.sin(theta), pz + up], axis=-1)
+
+
+def world_point(
+    range_m: float,
+    pan_deg: float,
+    tilt_deg: float,
+    head: HeadGeometry,
+    x_m: float,
+    y_m: float,
+    yaw_rad: float,
+) -> tuple[float, float, float]:
+    """One step's point in the world frame: :func:`robot_frame_points` then
+    :func:`robot_to_world` for a single measurement, without numpy's per-call overhead
+    (the sweep makes one point per step; the test suite checks both give the same)."""
+    theta, phi = math.radians(pan_deg), math.radians(tilt_deg)
+    lidar_forward, lidar_up = head.lidar_m
+    tilt_forward, tilt_up = head.tilt_axis_m
+    reach = lidar_forward + range_m
+    cos_phi, sin_phi = math.cos(phi), math.sin(phi)
+    forward = tilt_forward + reach * cos_phi - lidar_up * sin_phi
+    up = tilt_up + reach * sin_phi + lidar_up * cos_phi
+    px, py, pz = head.pan_axis_m
+    rx, ry, rz = px + forward * math.cos(theta), py + forward * math.sin(theta), pz + up
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return c * rx - s * ry + x_m, s * rx + c * ry + y_m, rz
 
 
 def robot_to_world(points: Any, x_m: Any, y_m: Any, yaw_rad: Any, z_m: Any = 0.0) -> Array:

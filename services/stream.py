@@ -7,7 +7,7 @@ Channels:
 ==========================  ======================  =========================================
 topic                       schema                  what
 ==========================  ======================  =========================================
-``/robotd/points``          foxglove.PointCloud     each batch of new points, frame ``world``
+``/robotd/points``          foxglove.PointCloud     new points, frame ``world``, stamped by the oldest
 ``/robotd/pose``            foxglove.PoseInFrame    the robot's pose
 ``/tf``                     foxglove.FrameTransforms  world -> base_link
 ``/robotd/gps``             foxglove.LocationFix    each GPS fix

@@ -38,7 +38,7 @@ from drivers.errors import SensorError, SensorTimeout
 from drivers.lidar_lite import LidarLiteV3, LidarReading
 from drivers.servo import PanTiltServo
 from services.filters import RangeFilter
-from services.geometry import HeadGeometry, robot_frame_points, robot_to_world
+from services.geometry import HeadGeometry, world_point
 from services.messages import SweepPoint
 from services.motion import GateState
 from services.motion_gate import MotionGateService
@@ -265,8 +265,7 @@ class SweepService:
                 last_s,
             )
         distance = self.filter.estimate(good)
-        robot_xyz = robot_frame_points([distance], [pan], [tilt], self.head)
-        world = robot_to_world(robot_xyz, pose.x_m, pose.y_m, pose.yaw_rad)[0]
+        world = world_point(distance, pan, tilt, self.head, pose.x_m, pose.y_m, pose.yaw_rad)
         point = SweepPoint(
             mid_ns, station, index, pan, tilt, tuple(good), distance,
             float(world[0]), float(world[1]), float(world[2]),

@@ -116,3 +116,20 @@ def test_local_tangent_plane_round_trip_over_the_40_m_yard() -> None:
     lat, lon, alt = enu_to_geodetic(anchor, enu)
     assert geodetic_to_enu(anchor, lat, lon, alt) == pytest.approx(enu, abs=1e-6)
     assert lat[0] < anchor.latitude_deg and lon[0] > anchor.longitude_deg
+
+
+def test_the_single_point_path_equals_the_vectorised_one() -> None:
+    from services.geometry import world_point
+
+    head = HeadGeometry(
+        pan_axis_m=(0.05, 0.01, 0.25), tilt_axis_m=(0.01, 0.04), lidar_m=(0.02, 0.015)
+    )
+    rng = np.random.default_rng(4)
+    for d, pan, tilt, x, y, yaw in zip(
+        rng.uniform(0.1, 40, 50), rng.uniform(-90, 90, 50), rng.uniform(-45, 45, 50),
+        rng.normal(size=50), rng.normal(size=50), rng.uniform(-3, 3, 50), strict=True,
+    ):  # fmt: skip
+        vectorised = robot_to_world(robot_frame_points([d], [pan], [tilt], head), x, y, yaw)[0]
+        assert world_point(d, pan, tilt, head, x, y, yaw) == pytest.approx(
+            tuple(vectorised), abs=1e-12
+        )

@@ -147,7 +147,7 @@ class LidarLiteEmulator(I2CDevice):
             measured = true_m
             if self.noise:
                 measured += self._rng.gauss(0.0, lidar_noise_sd_m(true_m))
-                if self._rng.random() < self.outlier_probability:
+                if self.outlier_probability and self._rng.random() < self.outlier_probability:
                     measured = true_m * self._rng.uniform(0.3, 1.7)
             centimetres = max(1, min(0xFFFF, round(measured * 100.0)))
             strength = max(8, min(255, int(255.0 / (1.0 + true_m / 8.0))))

@@ -122,6 +122,7 @@ class EmulatedSMBus:
         self.devices: dict[int, I2CDevice] = {}
         self.faults = faults or BusFaults()
         self._rng = random.Random(self.faults.seed)
+        self._faulty = bool(self.faults.nack_probability or self.faults.eio_probability)
         self._lock = threading.Lock()
         #: Faults injected so far, by errno.
         self.injected: Counter[int] = Counter()
@@ -140,6 +141,7 @@ class EmulatedSMBus:
     def set_faults(self, faults: BusFaults) -> None:
         self.faults = faults
         self._rng = random.Random(faults.seed)
+        self._faulty = bool(faults.nack_probability or faults.eio_probability)
 
     # -- context manager, as smbus2's SMBus
     def __enter__(self) -> Self:
@@ -159,9 +161,7 @@ class EmulatedSMBus:
             hook(address)
         self.transactions[address] += 1
         faults = self.faults
-        if (faults.nack_probability or faults.eio_probability) and (
-            faults.addresses is None or address in faults.addresses
-        ):
+        if self._faulty and (faults.addresses is None or address in faults.addresses):
             roll = self._rng.random()
             if roll < faults.nack_probability:
                 self.injected[errno.EREMOTEIO] += 1
