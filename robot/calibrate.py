@@ -24,6 +24,7 @@ from pathlib import Path
 from drivers.compass import CompassCalibration, fit_calibration
 from robot.hardware import Robot, calibration_path
 from services.export import atomic_write
+from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.calibrate")
 
@@ -118,13 +119,18 @@ def calibrate_compass(
 
 
 async def calibrate_compass_async(
-    robot: Robot, *, turns: float = 1.25, speed: float = 0.4, sample_interval_s: float = 0.05
+    robot: Robot,
+    i2c: DeviceWorker,
+    *,
+    turns: float = 1.25,
+    speed: float = 0.4,
+    sample_interval_s: float = 0.05,
 ) -> CompassCalibration:
-    """The same spin inside the daemon, sampling between asyncio sleeps."""
+    """The same spin inside the daemon: each reading on the I2C worker, never on the loop."""
     spin = CalibrationSpin(robot, turns=turns, speed=speed)
     spin.start()
     try:
-        while not spin.sample():
+        while not await i2c.call(spin.sample):
             await asyncio.sleep(sample_interval_s)
     finally:
         if robot.drive is not None:

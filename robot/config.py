@@ -34,6 +34,7 @@ FAULTS = (
     "lidar.nack",
     "lidar.stuck_busy",
     "lidar.unhealthy",
+    "i2c.wedged",
     "compass.absent",
     "compass.overflow",
     "servos.absent",

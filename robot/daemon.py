@@ -301,7 +301,7 @@ class Daemon:
         stuck = [
             w.name
             for w in (self.i2c, self.serial, self.camera_worker)
-            if w.busy and now - w.last_progress_s > 2 * period_s
+            if w.stuck_for(now) > 2 * period_s
         ]
         if stuck:
             log.error("watchdog withheld: worker stuck workers=%s", ",".join(stuck))
@@ -349,9 +349,9 @@ class Daemon:
 
             log.info("no compass calibration stored: spinning to calibrate")
             try:
-                await calibrate_compass_async(self.robot)
+                await calibrate_compass_async(self.robot, self.i2c)
                 self.result.calibrated = True
-            except CalibrationError as exc:
+            except (CalibrationError, SensorError) as exc:
                 log.error("compass calibration failed error=%s: headings uncorrected", exc)
             self.pose.estimator.yaw_rad = None  # take the first calibrated reading as truth
             await self.pose.read_compass_once()

@@ -13,9 +13,10 @@ watchdog uses to tell a working daemon from one whose I2C worker hangs.
 from __future__ import annotations
 
 import asyncio
+import queue
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
 from drivers.errors import SensorTimeout
@@ -24,44 +25,85 @@ _T = TypeVar("_T")
 
 
 class DeviceWorker:
+    """One daemon thread that runs one device's blocking calls in order (or inline).
+
+    A daemon thread, not a ThreadPoolExecutor: the executor's threads are joined at
+    interpreter exit, so one wedged ioctl would hang even a SIGTERM shutdown.
+    """
+
     def __init__(self, name: str, *, inline: bool = False, timeout_s: float = 5.0) -> None:
         self.name = name
         self.inline = inline
         self.timeout_s = timeout_s
-        self._executor = (
-            None
-            if inline
-            else ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"robotd-{name}")
-        )
         self.calls = 0
         self.busy = False
-        #: time.monotonic() when the last call returned (or raised).
+        #: time.monotonic() when the current call started, and when the last one returned.
+        self.call_started_s = 0.0
         self.last_progress_s = time.monotonic()
+        self._queue: queue.SimpleQueue[
+            tuple[Callable[..., Any], tuple[Any, ...], asyncio.Future[Any]] | None
+        ] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        if not inline:
+            self._thread = threading.Thread(target=self._serve, name=f"robotd-{name}", daemon=True)
+            self._thread.start()
+
+    def _serve(self) -> None:
+        while (job := self._queue.get()) is not None:
+            fn, args, future = job
+            loop = future.get_loop()
+            # The thread keeps the books: a call that outlives its caller's timeout is
+            # still stuck here, and the watchdog must see that.
+            self.call_started_s = time.monotonic()
+            self.busy = True
+            try:
+                result = fn(*args)
+            except BaseException as exc:  # handed to the awaiting task, whatever it is
+                loop.call_soon_threadsafe(_settle, future, None, exc)
+            else:
+                loop.call_soon_threadsafe(_settle, future, result, None)
+            finally:
+                self.busy = False
+                self.last_progress_s = time.monotonic()
+
+    def stuck_for(self, now: float | None = None) -> float:
+        """How long the current call has been running (0 when idle)."""
+        if not self.busy:
+            return 0.0
+        return (time.monotonic() if now is None else now) - self.call_started_s
 
     async def call(self, fn: Callable[..., _T], *args: Any) -> _T:
         self.calls += 1
-        self.busy = True
-        try:
-            if self._executor is None:
-                return fn(*args)
-            loop = asyncio.get_running_loop()
-            future = loop.run_in_executor(self._executor, fn, *args)
+        if self._thread is None:
+            self.call_started_s = time.monotonic()
+            self.busy = True
             try:
-                # Not asyncio.wait_for: on 3.11 it can swallow a cancellation that arrives as
-                # the call completes (gh-86296), and a task that ignores its cancel hangs the
-                # daemon's shutdown.
-                async with asyncio.timeout(self.timeout_s):
-                    return await future
-            except TimeoutError:
-                raise SensorTimeout(
-                    f"{self.name} worker: call did not return within {self.timeout_s:g} s",
-                    part=self.name,
-                ) from None
-        finally:
-            self.busy = False
-            self.last_progress_s = time.monotonic()
+                return fn(*args)
+            finally:
+                self.busy = False
+                self.last_progress_s = time.monotonic()
+        future: asyncio.Future[_T] = asyncio.get_running_loop().create_future()
+        self._queue.put((fn, args, future))
+        try:
+            # Not asyncio.wait_for: on 3.11 it can swallow a cancellation that arrives as the
+            # call completes (gh-86296), and a task that ignores its cancel hangs shutdown.
+            async with asyncio.timeout(self.timeout_s):
+                return await future
+        except TimeoutError:
+            raise SensorTimeout(
+                f"{self.name} worker: call did not return within {self.timeout_s:g} s",
+                part=self.name,
+            ) from None
 
     def close(self) -> None:
-        if self._executor is not None:
-            # Never wait for a wedged call at shutdown: cancel what is queued and go.
-            self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._thread is not None:
+            self._queue.put(None)  # a wedged call never reads it: the thread is a daemon
+
+
+def _settle(future: asyncio.Future[Any], result: Any, error: BaseException | None) -> None:
+    if future.done():  # the awaiting task was cancelled or timed out meanwhile
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        future.set_result(result)

@@ -169,3 +169,52 @@ def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> Non
     )
     assert done.returncode == 2
     assert "refusing to run as root" in done.stderr
+
+
+def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: Path) -> None:
+    config = tmp_path / "robotd.toml"
+    config.write_text(
+        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n[stream]\nenabled = false\n'
+        '[emulation]\nfaults = ["i2c.wedged"]\n'
+    )
+    path = tmp_path / "notify.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(path))
+    server.settimeout(0.2)
+    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")
+    env.pop("WATCHDOG_PID", None)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "robot.cli",
+            "--config",
+            str(config),
+            "run",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    pings: list[float] = []
+    try:
+        start = time.monotonic()
+        while time.monotonic() - start < 12:
+            try:
+                if server.recv(4096) == b"WATCHDOG=1":
+                    pings.append(time.monotonic() - start)
+            except TimeoutError:
+                continue
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        server.close()
+    assert pings, "no watchdog pings before the wedge"
+    # The bus wedges 3 s in; 2 watchdog periods (1 s) later the pings stop for good.
+    assert pings[-1] < 8.0, pings
+    assert process.returncode == 0

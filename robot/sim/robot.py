@@ -170,6 +170,16 @@ class SimRobot:
         )
         if "lidar.absent" not in faults:
             self.bus.attach(config.lidar.address, self.lidar)
+        if "i2c.wedged" in faults:
+            # 3 s after start every I2C transfer hangs, as a bus held low does.
+            wedge_at = timing.monotonic() + 3.0
+            forever = threading.Event()
+
+            def hang(_address: int) -> None:
+                if timing.monotonic() >= wedge_at:
+                    forever.wait()
+
+            self.bus.before_transaction = hang
         self.compass = QMC5883LEmulator(
             self._field, noise_ut=self.params.compass_noise_ut, seed=seed + 1
         )
