@@ -26,6 +26,10 @@ from typing import Any, Self
 from smbus2.smbus2 import I2C_M_RD
 
 
+#: Every one-byte write's payload, made once (the LIDAR's pointer writes are most of them).
+_BYTE = [bytes([value]) for value in range(256)]
+
+
 def nack() -> OSError:
     """The error the kernel raises when an address or byte is not acknowledged."""
     return OSError(errno.EREMOTEIO, "Remote I/O error")
@@ -181,7 +185,7 @@ class EmulatedSMBus:
 
     def write_byte(self, i2c_addr: int, value: int, force: bool | None = None) -> None:
         with self._lock:
-            self._device(i2c_addr).write(bytes([value & 0xFF]))
+            self._device(i2c_addr).write(_BYTE[value & 0xFF])
 
     def read_byte(self, i2c_addr: int, force: bool | None = None) -> int:
         with self._lock:
