@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import configparser
+import contextlib
 import os
 import shutil
 import signal
@@ -10,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,13 +53,14 @@ def test_watchdog_period_is_half_the_timeout_and_only_for_us(
     assert watchdog_period_s() is None
 
 
-def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def daemon_under_systemd(
+    tmp_path: Path, config_text: str
+) -> Iterator[tuple[subprocess.Popen[bytes], socket.socket]]:
+    """The real daemon process as systemd starts it: NOTIFY_SOCKET on a datagram socket the
+    test owns, WATCHDOG_USEC = 1 s (pings every 0.5 s)."""
     config = tmp_path / "robotd.toml"
-    config.write_text(
-        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
-        "[sweep]\npan_step_deg = 5\ntilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 5\n"
-        "[stream]\nport = 0\n"
-    )
+    config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + config_text)
     path = tmp_path / "notify.sock"
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     server.bind(str(path))
@@ -80,8 +83,18 @@ def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: 
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    messages: list[str] = []
     try:
+        yield process, server
+    finally:
+        if process.poll() is None:
+            process.kill()
+        server.close()
+
+
+def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: Path) -> None:
+    config = "[sweep]\npan_step_deg = 5\ntilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 5\n[stream]\nport = 0\n"
+    messages: list[str] = []
+    with daemon_under_systemd(tmp_path, config) as (process, server):
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and sum(m == "WATCHDOG=1" for m in messages) < 4:
             try:
@@ -100,10 +113,6 @@ def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: 
                 messages.append(server.recv(4096).decode())
             except TimeoutError:
                 break
-    finally:
-        if process.poll() is None:
-            process.kill()
-        server.close()
     assert process.returncode == 0
     assert took < 3.0
     assert "STOPPING=1" in messages
@@ -172,35 +181,9 @@ def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> Non
 
 
 def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: Path) -> None:
-    config = tmp_path / "robotd.toml"
-    config.write_text(
-        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n[stream]\nenabled = false\n'
-        '[emulation]\nfaults = ["i2c.wedged"]\n'
-    )
-    path = tmp_path / "notify.sock"
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    server.bind(str(path))
-    server.settimeout(0.2)
-    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")
-    env.pop("WATCHDOG_PID", None)
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "--config",
-            str(config),
-            "run",
-            "--out",
-            str(tmp_path / "out"),
-        ],
-        env=env,
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
     pings: list[float] = []
-    try:
+    config = '[stream]\nenabled = false\n[emulation]\nfaults = ["i2c.wedged"]\n'
+    with daemon_under_systemd(tmp_path, config) as (process, server):
         start = time.monotonic()
         while time.monotonic() - start < 12:
             try:
@@ -210,10 +193,6 @@ def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: P
                 continue
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=10)
-    finally:
-        if process.poll() is None:
-            process.kill()
-        server.close()
     assert pings, "no watchdog pings before the wedge"
     # The bus wedges 3 s in; 2 watchdog periods (1 s) later the pings stop for good.
     assert pings[-1] < 8.0, pings

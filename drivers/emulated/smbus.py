@@ -25,7 +25,6 @@ from typing import Any, Self
 
 from smbus2.smbus2 import I2C_M_RD
 
-
 #: Every one-byte write's payload, made once (the LIDAR's pointer writes are most of them).
 _BYTE = [bytes([value]) for value in range(256)]
 
