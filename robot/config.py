@@ -365,13 +365,6 @@ def load_config(
     return config
 
 
-def config_from_dict(data: dict[str, Any], name: str = "<dict>") -> Config:
-    """Validate an already-parsed mapping (tests, replayed recordings)."""
-    config: Config = _build(Config, data, name, "")
-    _check_consistency(config, name)
-    return config
-
-
 def _build(cls: type[Any], data: Any, file: str, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(file, prefix.rstrip("."), f"expected a table [{prefix.rstrip('.')}]")

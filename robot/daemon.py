@@ -69,7 +69,6 @@ class MissionResult:
     anchor_source: str = ""
     outputs: list[str] = field(default_factory=list)
     calibrated: bool = False
-    interrupted: bool = False
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
     stats: dict[str, Any] = field(default_factory=dict)
@@ -440,9 +439,6 @@ class Daemon:
                 if mission in done and not once and mission.exception() is None:
                     log.info("mission complete: idle, streaming until stopped")
                     await stopper
-                self.result.interrupted = stopper.done() and not (
-                    mission.done() and not mission.cancelled()
-                )
                 for task in [*tasks, mission, stopper]:
                     task.cancel()
         except* SensorError as group_error:

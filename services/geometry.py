@@ -130,8 +130,3 @@ def heading_to_yaw_rad(heading_deg: Any) -> Any:
 
 def yaw_to_heading_deg(yaw_rad: Any) -> Any:
     return (90.0 - np.degrees(np.asarray(yaw_rad, dtype=np.float64))) % 360.0
-
-
-def wrap_angle(rad: Any) -> Any:
-    """Wrap to (-π, π]."""
-    return -((-np.asarray(rad, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi)

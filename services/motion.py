@@ -140,10 +140,6 @@ class MotionGate:
         return self._previous_still_s
 
     @property
-    def motion_pause_active(self) -> bool:
-        return self._pause_started_s is not None
-
-    @property
     def allows_measuring(self) -> bool:
         if self.state is GateState.UNKNOWN:
             return self.on_unknown == "continue"

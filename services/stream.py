@@ -141,7 +141,6 @@ class LiveStream:
         self.camera = CompressedImageChannel("/robotd/camera", context=ctx)
         self.logs = LogChannel("/robotd/log", context=ctx)
         self.status = foxglove.Channel("/robotd/status", context=ctx)
-        self.published_points = 0
         self.handler = _LogForwarder(self)
         logging.getLogger().addHandler(self.handler)
         log.info("stream listening host=%s port=%d", host, self.port)
@@ -150,7 +149,6 @@ class LiveStream:
         if not points:
             return
         self.points.log(point_cloud(points, colours, stamp_ns), log_time=stamp_ns)
-        self.published_points += len(points)
 
     def publish_pose(self, pose: RobotPose) -> None:
         stamp = _stamp(pose.stamp_ns)

@@ -30,9 +30,6 @@ import math
 from collections import Counter, deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
-
-import numpy as np
 
 from drivers.errors import SensorError, SensorTimeout
 from drivers.lidar_lite import LidarLiteV3, LidarReading
@@ -379,9 +376,3 @@ class Navigator:
         await asyncio.sleep(0.5)
         here = self.pose.latest()
         return math.hypot(x - here.x_m, y - here.y_m) <= max(tolerance_m, 0.05)
-
-
-def points_array(points: list[SweepPoint]) -> np.ndarray[Any, np.dtype[np.float64]]:
-    """(N, 3) float64 world coordinates of the good steps."""
-    good = [p for p in points if p.ok]
-    return np.array([[p.x_m, p.y_m, p.z_m] for p in good], dtype=np.float64).reshape(-1, 3)

@@ -13,6 +13,7 @@ like an unplugged sensor). Bus-level NACK/EIO come from :class:`BusFaults` on th
 from __future__ import annotations
 
 import random
+from collections import deque
 from collections.abc import Callable
 
 from drivers.emulated.smbus import I2CDevice, nack
@@ -97,10 +98,9 @@ class LidarLiteEmulator(I2CDevice):
         self._busy_until = 0.0
         self._polls_left = 0
         self._last_cm = 0
-        #: Every measure command received, in order (0x03 or 0x04): the bias cadence.
-        self.commands: list[int] = []
-        #: True range behind each measurement, for ground-truth checks.
-        self.true_ranges: list[float | None] = []
+        #: The latest measure commands received, in order (0x03 or 0x04): the bias cadence.
+        #: Bounded, so an emulator running for hours does not grow without end.
+        self.commands: deque[int] = deque(maxlen=10_000)
         self._reset_registers()
 
     def _reset_registers(self) -> None:
@@ -137,7 +137,6 @@ class LidarLiteEmulator(I2CDevice):
     def _start_measurement(self, command: int) -> None:
         self.commands.append(command)
         true_m = self.range_at()
-        self.true_ranges.append(true_m)
         status = self._idle_status()
         if true_m is None or true_m > MAX_RANGE_M or true_m <= 0.0:
             status |= STATUS_INVALID_SIGNAL

@@ -41,7 +41,7 @@ from drivers.emulated.smbus import BusFaults, EmulatedSMBus
 from drivers.timing import SYSTEM, Timing
 from robot.config import Config, ServoAxisSection
 from robot.sim.scenarios import Scenario
-from robot.sim.world import directions
+from robot.sim.world import cast_cylinder, directions
 from services.geo import GeoAnchor, enu_to_geodetic
 from services.geometry import HeadGeometry, robot_frame_points
 
@@ -340,9 +340,7 @@ class SimRobot:
             where = walker.position(t)
             if where is None:
                 continue
-            from robot.sim.world import _cast_cylinder
-
-            person = _cast_cylinder(
+            person = cast_cylinder(
                 origins, rays, where[0], where[1], walker.radius, 0.0, walker.height
             )
             visible = np.isfinite(person) & (person < static)

@@ -163,7 +163,7 @@ class World:
             best = np.minimum(best, self._cast_slabs(o, d))
         for trunk in self.trunks:
             cx, cy = self._trunk_centre(trunk, t, o[:, 2])
-            best = np.minimum(best, _cast_cylinder(o, d, cx, cy, trunk.radius, 0.0, trunk.height))
+            best = np.minimum(best, cast_cylinder(o, d, cx, cy, trunk.radius, 0.0, trunk.height))
             if dynamic and trunk.canopy_density_per_m > 0:
                 best = np.minimum(best, self._cast_leaves(o, d, trunk, cx, cy))
         if dynamic:
@@ -172,7 +172,7 @@ class World:
                 if where is not None:
                     best = np.minimum(
                         best,
-                        _cast_cylinder(o, d, where[0], where[1], walker.radius, 0.0, walker.height),
+                        cast_cylinder(o, d, where[0], where[1], walker.radius, 0.0, walker.height),
                     )
         return best
 
@@ -209,8 +209,8 @@ class World:
         return trunk.x + offset * math.cos(wind), trunk.y + offset * math.sin(wind)
 
     def _cast_leaves(self, o: Array, d: Array, trunk: Trunk, cx: Array, cy: Array) -> Array:
-        outer = _cast_cylinder(o, d, cx, cy, trunk.canopy_outer_m, trunk.canopy_z0, trunk.height)
-        inner = _cast_cylinder(o, d, cx, cy, trunk.canopy_inner_m, trunk.canopy_z0, trunk.height)
+        outer = cast_cylinder(o, d, cx, cy, trunk.canopy_outer_m, trunk.canopy_z0, trunk.height)
+        inner = cast_cylinder(o, d, cx, cy, trunk.canopy_inner_m, trunk.canopy_z0, trunk.height)
         crossing = np.isfinite(outer)
         entry = np.where(crossing, outer, 0.0)
         path = np.where(
@@ -252,7 +252,7 @@ class World:
         return best
 
 
-def _cast_cylinder(
+def cast_cylinder(
     o: Array, d: Array, cx: Any, cy: Any, radius: float, z0: float, z1: float
 ) -> Array:
     """Entry range of rays into a vertical cylinder (inf if they miss it)."""
