@@ -166,6 +166,8 @@ class Compass:
         self.timing = timing
         #: Readings refused because an axis overflowed.
         self.overflows = 0
+        #: The raw field of the last reading :meth:`read_heading` used (for the recording).
+        self.last_field: MagneticField | None = None
 
     def configure(self) -> None:
         raise NotImplementedError
@@ -183,6 +185,7 @@ class Compass:
         for _ in range(samples):
             field = self.read_field()
             if not field.overflow:
+                self.last_field = field
                 xs.append(field.x_ut)
                 ys.append(field.y_ut)
         if not xs:

@@ -224,10 +224,13 @@ class GpsReceiver:
         self._port = port
         self.decoder = NmeaDecoder()
         self.last_sentence_ns = 0
+        #: The raw bytes of the last poll, as received (for the recording).
+        self.last_chunk = b""
 
     def poll(self) -> list[GpsFix]:
         waiting = self._port.in_waiting
         chunk = self._port.read(max(1, min(waiting, 4096)))
+        self.last_chunk = chunk
         if not chunk:
             return []
         now = time.monotonic_ns()

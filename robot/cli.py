@@ -84,6 +84,29 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--short", action="store_true", help="coarse sweep pattern (what CI runs)")
     sim.add_argument("--no-stream", action="store_true", help="do not start the live stream")
 
+    mapper = commands.add_parser(
+        "map", help="map a recorded 2D lidar log: map.pgm + map.yaml, map.png, trajectory.csv"
+    )
+    mapper.add_argument("log", help="BreezySLAM .dat or CARMEN .log / .log.gz")
+    mapper.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+    mapper.add_argument(
+        "--no-odometry", action="store_true", help="ignore the log's odometry (scan matching only)"
+    )
+    mapper.add_argument(
+        "--resolution", type=float, default=0.04, help="cell size in metres (default 0.04)"
+    )
+
+    replay = commands.add_parser(
+        "replay", help="run the services on a recording's raw readings and write the outputs"
+    )
+    replay.add_argument("recording", help="an .mcap file from the state directory's recordings/")
+    replay.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+    export = commands.add_parser(
+        "export", help="a recording (.mcap) or a session directory to PLY, PCD and PGM+YAML"
+    )
+    export.add_argument("source", help="an .mcap recording or a session directory")
+    export.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+
     config = commands.add_parser("config", help="show or validate configuration")
     config_commands = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     config_commands.add_parser("show", help="print the effective configuration as TOML")
@@ -133,6 +156,28 @@ def _load(args: argparse.Namespace) -> Config:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "map":
+        import json
+        from pathlib import Path
+
+        from robot.maplog import map_log, progress_stream
+        from services.mapping.logs import LogFormatError
+
+        try:
+            summary = map_log(
+                Path(args.log),
+                Path(args.out),
+                odometry=not args.no_odometry,
+                resolution_m=args.resolution,
+                progress=progress_stream(),
+            )
+        except (LogFormatError, FileNotFoundError, ValueError) as exc:
+            print(f"robotd: map: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+        print(json.dumps(summary))
+        return EXIT_OK
+    if args.command in ("replay", "export"):
+        return _replay(args)
     if args.command == "config":
         if args.config_command == "show":
             print(to_toml(_load(args)), end="")
@@ -200,6 +245,24 @@ def _dispatch(args: argparse.Namespace) -> int:
     finally:
         robot.close()
     raise AssertionError(f"unhandled command {args.command}")  # pragma: no cover
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from robot.replay import ReplayError, export, replay
+
+    try:
+        if args.command == "replay":
+            summary = replay(Path(args.recording), Path(args.out))
+        else:
+            summary = export(Path(args.source), Path(args.out))
+    except (ReplayError, FileNotFoundError) as exc:
+        print(f"robotd: {args.command}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    print(json.dumps(summary))
+    return EXIT_OK
 
 
 def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:

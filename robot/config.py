@@ -44,6 +44,7 @@ FAULTS = (
     "gps.silent",
     "gps.garbage",
     "camera.dead",
+    "recording.disk_full",
 )
 
 
@@ -289,6 +290,21 @@ class StreamSection:
 
 
 @dataclass(frozen=True)
+class RecordingSection:
+    """MCAP recording of every raw reading, in the state directory's recordings/."""
+
+    enabled: bool = True
+    #: The file is flushed and fsynced at least this often (what a power cut can lose).
+    flush_s: float = _num(1.0, 0.05, 1.0, "s")
+    max_file_mb: float = _num(256.0, 1.0, 1e6, "MB")
+    max_file_minutes: float = _num(60.0, 1.0, 1440.0, "min")
+    #: The oldest recordings are deleted while all of them together are larger than this.
+    keep_mb: float = _num(4096.0, 1.0, 1e9, "MB")
+    #: One camera frame (JPEG) is kept every this many seconds.
+    camera_every_s: float = _num(1.0, 0.1, 3600.0, "s")
+
+
+@dataclass(frozen=True)
 class EmulationSection:
     """Only for `hardware = "emulated"`: faults to inject, and the noise seed."""
 
@@ -323,6 +339,7 @@ class Config:
     sweep: SweepSection = field(default_factory=SweepSection)
     motion: MotionSection = field(default_factory=MotionSection)
     stream: StreamSection = field(default_factory=StreamSection)
+    recording: RecordingSection = field(default_factory=RecordingSection)
     emulation: EmulationSection = field(default_factory=EmulationSection)
 
     @property

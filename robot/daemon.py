@@ -23,21 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from drivers.errors import SensorError
-from robot.config import Config
-from robot.hardware import Robot, calibration_path
+from robot.config import Config, to_toml
+from robot.hardware import Robot, calibration_path, state_directory
 from robot.notify import Notifier, watchdog_period_s
-from services.export import (
-    atomic_write,
-    cloud_pictures,
-    distance_colours,
-    path_csv,
-    path_geojson,
-    pcd_bytes,
-    ply_bytes,
-)
+from services.export import distance_colours, write_session
 from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
@@ -47,6 +37,7 @@ from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
 from services.obstacles import ObstacleGuard
 from services.pose import PoseService
+from services.recording import NullRecorder, Recorder, RecordingSettings, enospc_opener
 from services.sweep import Navigator, SweepPattern, SweepService
 from services.workers import DeviceWorker
 
@@ -174,6 +165,31 @@ class Daemon:
         self._moves_seen = 0
         self._index: dict[tuple[int, int], int] = {}
         self._last_flush_ns = 0
+        self.recorder: Recorder | NullRecorder = NullRecorder()
+
+    def _start_recording(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Open the recording and hand it to every service that reads a device."""
+        r = self.config.recording
+        if not r.enabled:
+            return
+        opener = None
+        if self.config.emulated and "recording.disk_full" in self.config.emulation.faults:
+            opener = enospc_opener(256 * 1024)  # the disk fills after 256 kB
+        self.recorder = Recorder(
+            RecordingSettings(
+                state_directory(self.config) / "recordings",
+                flush_s=r.flush_s,
+                max_file_mb=r.max_file_mb,
+                max_file_minutes=r.max_file_minutes,
+                keep_mb=r.keep_mb,
+                camera_every_s=r.camera_every_s,
+            ),
+            config_toml=to_toml(self.config),
+            clock_ns=lambda: int(loop.time() * 1e9),
+            opener=opener,
+        )
+        for service in (self.pose, self.sweeper, self.gps, self.gate):
+            service.recorder = self.recorder
 
     def _robot_moving(self) -> bool:
         """Whether the robot moves now or has moved since the previous camera frame."""
@@ -187,6 +203,11 @@ class Daemon:
     # ---------------------------------------------------------------- points
 
     async def _emit(self, point: SweepPoint) -> None:
+        self.recorder.record(
+            "/sweep/emit",
+            point.stamp_ns,
+            {"station": point.station, "step": point.step, "attempt": point.attempt},
+        )
         # A step measured again (after a LIDAR outage) replaces its failed first try.
         key = (point.station, point.step)
         if key in self._index:
@@ -223,39 +244,26 @@ class Daemon:
 
     def write_outputs(self) -> list[str]:
         """The cloud, the path and the pictures, each replaced atomically."""
-        out = self.out_dir
-        good = [p for p in self.result.points if p.ok]
-        xyz = np.array([[p.x_m, p.y_m, p.z_m] for p in good], dtype=np.float64).reshape(-1, 3)
-        colours = distance_colours([p.range_m for p in good], COLOUR_RANGE_M)
-        stations = np.array([p.station for p in good], dtype=np.uint8)
         path = [
             (pose.stamp_ns / 1e9, pose.x_m, pose.y_m, pose.yaw_rad)
             for pose in self.pose.history.all()[::5]
         ]
         self.result.path = path
-        anchor = self.gps.anchor
-        written = []
-        for name, data in (
-            ("cloud.ply", ply_bytes(xyz, colours, stations)),
-            ("cloud.pcd", pcd_bytes(xyz, colours, stations)),
-            ("path.csv", path_csv(path, anchor)),
-        ):
-            atomic_write(out / name, data)
-            written.append(name)
-        if anchor is not None:
-            stations_xy = [(x, y) for x, y, _, _ in self.result.station_poses]
-            atomic_write(out / "path.geojson", path_geojson(path, stations_xy, anchor))
-            written.append("path.geojson")
-        top, perspective = cloud_pictures(xyz, colours, [(x, y) for _, x, y, _ in path])
-        atomic_write(out / "cloud_top.png", top)
-        atomic_write(out / "cloud_perspective.png", perspective)
-        written += ["cloud_top.png", "cloud_perspective.png"]
+        written = write_session(
+            self.out_dir,
+            self.result.points,
+            path,
+            self.gps.anchor,
+            [(x, y) for x, y, _, _ in self.result.station_poses],
+            COLOUR_RANGE_M,
+        )
         self.result.outputs = written
+        good = sum(p.ok for p in self.result.points)
         log.info(
             "outputs written dir=%s points=%d failed=%d",
-            out,
-            len(good),
-            len(self.result.points) - len(good),
+            self.out_dir,
+            good,
+            len(self.result.points) - good,
         )
         return written
 
@@ -291,7 +299,8 @@ class Daemon:
         return (
             f"station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
             f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
-            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']}"
+            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']}, "
+            f"recording {s['recording']}"
         )
 
     def making_progress(self, period_s: float) -> bool:
@@ -333,6 +342,12 @@ class Daemon:
             "gps_fix": self.gps.has_fix,
             "i2c_errors": sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0,
             "blocked": self.guard.blocked.side if self.guard.blocked else "",
+            "recording": (
+                "off" if not self.config.recording.enabled else (self.recorder.error or "ok")
+            ),
+            "health": (
+                "degraded" if self.sweeper.stats.health != "ok" or self.recorder.error else "ok"
+            ),
         }
 
     async def _mission(self) -> None:
@@ -352,7 +367,7 @@ class Daemon:
                 self.result.calibrated = True
             except (CalibrationError, SensorError) as exc:
                 log.error("compass calibration failed error=%s: headings uncorrected", exc)
-            self.pose.estimator.yaw_rad = None  # take the first calibrated reading as truth
+            self.pose.reset_yaw()  # take the first calibrated reading as truth
             await self.pose.read_compass_once()
         for index, (x, y) in enumerate(cfg.stations):
             station = index + 1
@@ -376,6 +391,12 @@ class Daemon:
             self.result.station_poses.append(
                 (here.x_m, here.y_m, here.yaw_rad, here.stamp_ns / 1e9)
             )
+            self.recorder.record(
+                "/mission/station",
+                here.stamp_ns,
+                {"station": station, "x_m": here.x_m, "y_m": here.y_m, "yaw_rad": here.yaw_rad,
+                 "reached": reached},
+            )  # fmt: skip
             log.info(
                 "sweep start station=%d x=%.3f y=%.3f yaw_deg=%.2f steps=%d",
                 station,
@@ -411,6 +432,7 @@ class Daemon:
                 loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
         start_sim = loop.time()
+        self._start_recording(loop)
         if self.stream_enabled:
             from services.stream import LiveStream
 
@@ -456,6 +478,7 @@ class Daemon:
                         servo.release()
             self._flush_batch()
             self.write_outputs()
+            self.recorder.close()
             if self.stream is not None:
                 self.stream.close()
             for worker in (self.i2c, self.gpio, self.serial, self.camera_worker):

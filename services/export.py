@@ -236,3 +236,36 @@ def _render(points: Array, colours: Array, route: Array, size: int, *, view: str
     label = "top view (x east, y north)" if view == "top" else "perspective"
     cv2.putText(image, label, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (40, 40, 40), 2, cv2.LINE_AA)
     return image
+
+
+def write_session(
+    out: Path,
+    points: Sequence[Any],
+    path: Sequence[tuple[float, float, float, float]],
+    anchor: GeoAnchor | None,
+    stations_xy: Sequence[tuple[float, float]],
+    colour_range_m: float,
+) -> list[str]:
+    """The daemon's outputs for a list of SweepPoints (failed ones are skipped): cloud.ply,
+    cloud.pcd, path.csv, path.geojson (with an anchor), two pictures. Live and replayed
+    sessions both come through here, so the same points give the same bytes."""
+    good = [p for p in points if p.ok]
+    xyz = np.array([[p.x_m, p.y_m, p.z_m] for p in good], dtype=np.float64).reshape(-1, 3)
+    colours = distance_colours([p.range_m for p in good], colour_range_m)
+    stations = np.array([p.station for p in good], dtype=np.uint8)
+    written = []
+    for name, data in (
+        ("cloud.ply", ply_bytes(xyz, colours, stations)),
+        ("cloud.pcd", pcd_bytes(xyz, colours, stations)),
+        ("path.csv", path_csv(path, anchor)),
+    ):
+        atomic_write(out / name, data)
+        written.append(name)
+    if anchor is not None:
+        atomic_write(out / "path.geojson", path_geojson(path, stations_xy, anchor))
+        written.append("path.geojson")
+    top, perspective = cloud_pictures(xyz, colours, [(x, y) for _, x, y, _ in path])
+    atomic_write(out / "cloud_top.png", top)
+    atomic_write(out / "cloud_perspective.png", perspective)
+    written += ["cloud_top.png", "cloud_perspective.png"]
+    return written

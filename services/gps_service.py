@@ -17,6 +17,7 @@ from drivers.errors import SensorError
 from drivers.gps import GpsFix, GpsReceiver
 from services.geo import GeoAnchor, enu_to_geodetic
 from services.pose import PoseService
+from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.gps")
@@ -39,6 +40,7 @@ class GpsService:
         self.anchor_source = "configured origin" if origin else ""
         self.fixes: list[GpsFix] = []
         self.poll_s = poll_s
+        self.recorder: RawRecorder = NullRecorder()
 
     @property
     def has_fix(self) -> bool:
@@ -65,11 +67,27 @@ class GpsService:
             except OSError as exc:
                 log.error("gps port failed error=%s", exc)
                 return
+            if receiver.last_chunk:
+                stamp = int(asyncio.get_running_loop().time() * 1e9)
+                # latin-1 keeps every byte, garbage included, as one character.
+                self.recorder.record(
+                    "/raw/nmea", stamp, {"data": receiver.last_chunk.decode("latin-1")}
+                )
             for fix in fixes:
                 self.fixes.append(fix)
                 if self.anchor is None:
                     self.anchor = self._anchor_from(fix)
                     self.anchor_source = "first fix"
+                    self.recorder.record(
+                        "/gps/anchor",
+                        int(asyncio.get_running_loop().time() * 1e9),
+                        {
+                            "latitude_deg": self.anchor.latitude_deg,
+                            "longitude_deg": self.anchor.longitude_deg,
+                            "altitude_m": self.anchor.altitude_m,
+                            "source": self.anchor_source,
+                        },
+                    )
                     log.info(
                         "gps anchor lat=%.7f lon=%.7f sats=%s hdop=%s",
                         self.anchor.latitude_deg,

@@ -30,6 +30,8 @@ class SweepPoint:
     first_sample_ns: int = 0
     last_sample_ns: int = 0
     failed: str = ""
+    #: Which measurement of this step it is (a motion rewind measures a step again).
+    attempt: int = 1
 
     @property
     def ok(self) -> bool:

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from drivers.camera import Camera
 from drivers.errors import SensorError
 from services.motion import GateState, MotionGate
+from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.motion")
@@ -36,6 +37,7 @@ class MotionGateService:
         self.frames = 0
         self.latest_frame: object | None = None
         self._last_state: GateState | None = None
+        self.recorder: RawRecorder = NullRecorder()
 
     @property
     def allows_measuring(self) -> bool:
@@ -66,7 +68,16 @@ class MotionGateService:
                 self.frames += 1
                 self.latest_frame = frame
                 gate.frame(frame.image, now)
+                self.recorder.camera(int(now * 1e9), frame.image, now)
             if gate.state is not self._last_state:
+                self.recorder.record(
+                    "/raw/motion",
+                    int(now * 1e9),
+                    {
+                        "state": gate.state.name.lower(),
+                        "boxes": [list(map(int, b)) for b in gate.last_boxes],
+                    },
+                )
                 if gate.state is GateState.UNKNOWN:
                     log.warning("motion gate unknown: no camera frames policy=%s", gate.on_unknown)
                 elif gate.state is GateState.PAUSED and self._last_state is GateState.OPEN:

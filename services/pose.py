@@ -15,6 +15,7 @@ from drivers.compass import Compass
 from drivers.encoder import WheelEncoder
 from drivers.errors import SensorError
 from services.odometry import DiffDriveOdometry, Pose, PoseEstimator, PoseHistory
+from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.pose")
@@ -42,6 +43,9 @@ class PoseService:
         self.compass_overflows = 0
         self.ready = asyncio.Event()
         self.last_update_s = 0.0
+        #: Every input of the estimator is recorded, in order, so a replay rebuilds the
+        #: same pose history bit for bit (robot/replay.py).
+        self.recorder: RawRecorder = NullRecorder()
 
     def _now_ns(self) -> int:
         return int(asyncio.get_running_loop().time() * 1e9)
@@ -49,6 +53,7 @@ class PoseService:
     async def read_compass_once(self) -> None:
         if self.compass is None:
             if self.estimator.yaw_rad is None:
+                self.recorder.record("/raw/compass", self._now_ns(), {"absent": True})
                 self.estimator.yaw_rad = 0.0
             return
         compass = self.compass
@@ -62,12 +67,32 @@ class PoseService:
             self.compass_overflows += 1
             log.warning("compass overflow: heading skipped")
             return
-        self.estimator.compass(math.radians(90.0 - heading), self._now_ns())
+        now_ns = self._now_ns()
+        field = compass.last_field
+        self.recorder.record(
+            "/raw/compass",
+            now_ns,
+            {
+                "heading_deg": heading,
+                "field_ut": None if field is None else [field.x_ut, field.y_ut, field.z_ut],
+            },
+        )
+        self.estimator.compass(math.radians(90.0 - heading), now_ns)
+
+    def reset_yaw(self) -> None:
+        """Forget the heading: the next compass reading is taken as the truth."""
+        self.recorder.record("/raw/compass", self._now_ns(), {"reset": True})
+        self.estimator.yaw_rad = None
 
     def update_wheels(self) -> Pose:
+        now_ns = self._now_ns()
         if self.left is not None and self.right is not None:
-            self.estimator.wheels(self.left.ticks, self.right.ticks)
-        pose = self.estimator.pose(self._now_ns())
+            left, right = self.left.ticks, self.right.ticks
+            self.recorder.record("/raw/wheels", now_ns, {"left": left, "right": right})
+            self.estimator.wheels(left, right)
+        else:
+            self.recorder.record("/raw/wheels", now_ns, {})
+        pose = self.estimator.pose(now_ns)
         self.history.append(pose)
         self.last_update_s = asyncio.get_running_loop().time()
         return pose

@@ -42,6 +42,7 @@ from services.motion_gate import MotionGateService
 from services.obstacles import ObstacleGuard
 from services.odometry import wrap
 from services.pose import PoseService
+from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.sweep")
@@ -123,6 +124,9 @@ class SweepService:
         self.progress = (0, 0)  # steps done in this sweep, steps in it
         self.station = 0
         self.last_progress_s = 0.0
+        self.recorder: RawRecorder = NullRecorder()
+        #: Measurements made of each (station, step): a motion rewind measures a step again.
+        self.attempts: Counter[tuple[int, int]] = Counter()
 
     def _now(self) -> float:
         return asyncio.get_running_loop().time()
@@ -216,7 +220,15 @@ class SweepService:
         assert self.pan is not None
         assert self.tilt is not None
         lidar = self.lidar
+        self.attempts[(station, index)] += 1
+        attempt = self.attempts[(station, index)]
+        rec = self.recorder
         arrival = max(self.pan.move_to(pan), self.tilt.move_to(tilt))
+        rec.record(
+            "/raw/servo",
+            int(self._now() * 1e9),
+            {"pan_deg": pan, "tilt_deg": tilt, "arrival_s": arrival},
+        )
         wait = arrival - self._now()
         if wait > 0:
             await asyncio.sleep(wait)
@@ -225,21 +237,48 @@ class SweepService:
         problem = ""
         for _ in range(samples):
             try:
-                readings.append(await self.i2c.call(lidar.measure))
+                reading = await self.i2c.call(lidar.measure)
             except SensorTimeout as exc:
                 problem = f"timeout: {exc}"
+                rec.record(
+                    "/raw/lidar",
+                    int(self._now() * 1e9),
+                    _sample(station, index, attempt, None, problem),
+                )
                 break
             except SensorError as exc:
                 problem = f"error: {exc}"
+                rec.record(
+                    "/raw/lidar",
+                    int(self._now() * 1e9),
+                    _sample(station, index, attempt, None, problem),
+                )
                 break
+            readings.append(reading)
+            rec.record(
+                "/raw/lidar", reading.stamp_ns, _sample(station, index, attempt, reading, "")
+            )
         last_s = self._now()
         self.stats.samples_taken += len(readings)
         good = [r.distance_m for r in readings if r.distance_m is not None]
         mid_ns = int((first_s + last_s) / 2 * 1e9)
         pose = self.pose.pose_at(mid_ns)
+        step_record = {
+            "station": station,
+            "step": index,
+            "attempt": attempt,
+            "pan_deg": pan,
+            "tilt_deg": tilt,
+            "samples_m": good,
+            "first_ns": int(first_s * 1e9),
+            "last_ns": int(last_s * 1e9),
+            "mid_ns": mid_ns,
+            "pose": [pose.x_m, pose.y_m, pose.yaw_rad],
+        }
         if not good:
             reasons = sorted({r.reason for r in readings}) or [problem or "no reading"]
             failed = "no valid sample: " + ", ".join(reasons)
+            rec.record("/sweep/step", mid_ns, {**step_record, "failed": failed, "range_m": None})
             return (
                 SweepPoint(
                     mid_ns,
@@ -258,15 +297,18 @@ class SweepService:
                     int(first_s * 1e9),
                     int(last_s * 1e9),
                     failed,
+                    attempt,
                 ),
                 last_s,
             )
         distance = self.filter.estimate(good)
+        rec.record("/sweep/step", mid_ns, {**step_record, "failed": "", "range_m": distance})
         world = world_point(distance, pan, tilt, self.head, pose.x_m, pose.y_m, pose.yaw_rad)
         point = SweepPoint(
             mid_ns, station, index, pan, tilt, tuple(good), distance,
             float(world[0]), float(world[1]), float(world[2]),
             pose.x_m, pose.y_m, pose.yaw_rad, int(first_s * 1e9), int(last_s * 1e9),
+            attempt=attempt,
         )  # fmt: skip
         return point, last_s
 
@@ -293,6 +335,25 @@ class SweepService:
         self.stats.lidar_outages.append((start, self._now()))
         self.stats.health = "ok"
         log.warning("lidar back after %.1f s: resuming", self._now() - start)
+
+
+def _sample(
+    station: int, step: int, attempt: int, reading: LidarReading | None, problem: str
+) -> dict[str, object]:
+    """A LIDAR sample as recorded: the reading, or the exception that replaced it."""
+    if reading is None:
+        return {"station": station, "step": step, "attempt": attempt, "distance_m": None,
+                "strength": None, "status": None, "reason": problem}  # fmt: skip
+    return {
+        "station": station,
+        "step": step,
+        "attempt": attempt,
+        "distance_m": reading.distance_m,
+        "strength": reading.signal_strength,
+        "status": reading.status,
+        "bias_corrected": reading.bias_corrected,
+        "reason": reading.reason,
+    }
 
 
 def _lidar_silent(failed: str) -> bool:

@@ -18,6 +18,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,9 @@ from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot
 from robot.sim.scenarios import Scenario, scenario
 from services.export import atomic_write
+from services.mapping.files import wall_agreement, write_map
+from services.mapping.grid import GridSettings, OccupancyGrid
+from services.messages import SweepPoint
 
 log = logging.getLogger("robotd.sim")
 
@@ -166,6 +170,10 @@ def run_sim(
     summary = summarise(
         chosen, sim, daemon, result, seed=seed, short=short, wall_s=time.monotonic() - wall_start
     )
+    summary["occupancy_map"] = ring_map(chosen, result.points, out)
+    summary["outputs"] = sorted(
+        [*summary["outputs"], "map.pgm", "map.yaml", "map.png", "trajectory.csv"]
+    )
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     log.info(
         "sim done scenario=%s points=%d wall_s=%.1f out=%s",
@@ -209,6 +217,36 @@ def _moving_in_view_intervals(
     if start is not None and previous_t is not None:
         intervals.append((start, previous_t))
     return intervals
+
+
+def ring_map(chosen: Scenario, points: Sequence[SweepPoint], out: Path) -> dict[str, Any]:
+    """The 2D occupancy map of the sweep's horizontal ring (tilt 0) from every station,
+    written as map.pgm/map.yaml/map.png/trajectory.csv, and its agreement with the true
+    walls (the share of occupied cells within 1.5 cells of a true surface, and their RMS)."""
+    x0, y0 = chosen.stations[0]
+    ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
+    grid = OccupancyGrid(GridSettings())
+    trajectory: list[tuple[float, float, float, float]] = []
+    for station in sorted({p.station for p in ring}):
+        mine = [p for p in ring if p.station == station]
+        sx, sy = mine[0].pose_x_m + x0, mine[0].pose_y_m + y0
+        hits = np.array([[p.x_m + x0, p.y_m + y0] for p in mine])
+        grid.update((sx, sy), hits, np.hypot(hits[:, 0] - sx, hits[:, 1] - sy))
+        trajectory.append((mine[0].stamp_ns / 1e9, sx, sy, mine[0].pose_yaw_rad))
+    write_map(out, grid, trajectory)
+    height = float(np.mean([p.z_m for p in ring])) if ring else 0.0
+
+    def distance(cells: Any) -> Any:
+        xy = np.asarray(cells, dtype=np.float64)
+        return chosen.world.distance_to_surfaces(np.c_[xy, np.full(len(xy), height)])
+
+    agreement = wall_agreement(grid, distance)
+    return {
+        "ring_points": len(ring),
+        "resolution_m": grid.resolution,
+        "height_m": round(height, 3),
+        **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in agreement.items()},
+    }
 
 
 def summarise(

@@ -141,6 +141,12 @@ class World:
         self.slabs.extend(slabs)
         self._compile()
 
+    def walls_at(self, z: float) -> Array:
+        """Wall footprints (N, 4: x0 y0 x1 y1, metres) that a horizontal ray at ``z`` meets."""
+        w = self._w
+        segments: Array = w[(w[:, 4] <= z) & (w[:, 5] >= z)][:, :4].copy()
+        return segments
+
     def is_static(self, t: float) -> bool:
         """True when nothing in the world can change its shape at time ``t``."""
         if any(trunk.sway_amplitude_m or trunk.canopy_density_per_m for trunk in self.trunks):
@@ -149,15 +155,24 @@ class World:
 
     # ------------------------------------------------------------------ ray casting
 
-    def cast(self, origins: Any, directions: Any, t: float = 0.0, *, dynamic: bool = True) -> Array:
+    def cast(
+        self,
+        origins: Any,
+        directions: Any,
+        t: float = 0.0,
+        *,
+        dynamic: bool = True,
+        walls: bool = True,
+    ) -> Array:
         """Range (metres) along each unit direction to the first surface; inf for none.
 
-        ``dynamic=False`` leaves out the person and the leaves (the static scene).
+        ``dynamic=False`` leaves out the person and the leaves (the static scene);
+        ``walls=False`` leaves out the walls (a caller casting them itself, displaced).
         """
         o = np.atleast_2d(np.asarray(origins, dtype=np.float64))
         d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
         best = np.full(max(len(o), len(d)), np.inf)
-        if len(self._w):
+        if walls and len(self._w):
             best = np.minimum(best, self._cast_walls(o, d))
         if len(self._s):
             best = np.minimum(best, self._cast_slabs(o, d))

@@ -1,0 +1,188 @@
+"""``robotd replay FILE.mcap``: the same services on recorded raw readings, the same outputs.
+
+The recording holds every input the pose estimator saw, in order (wheel ticks at each pose
+update, compass headings, the yaw reset after a calibration spin), and every LIDAR sample
+with the step it belongs to. Replay feeds them, in the recorded order, into a fresh
+:class:`~services.odometry.PoseEstimator` and :class:`~services.odometry.PoseHistory`; at
+each recorded step it runs the configured range filter on the step's samples, takes the pose
+from the history as it stood at that moment (as the live sweep did), and computes the point
+with the head geometry. ``/sweep/emit`` says which measurement of a step became final.
+The outputs go through the same writer as the live daemon's, so with the recorded
+configuration the cloud is the live one bit for bit; a truncated recording (power cut)
+replays up to its last flush.
+
+``robotd export`` is replay writing the cloud (PLY, PCD) and the horizontal ring's occupancy
+map (PGM + YAML).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.config import Config, load_config
+from robot.daemon import COLOUR_RANGE_M, head_geometry
+from services.export import write_session
+from services.filters import make_filter
+from services.geo import GeoAnchor
+from services.geometry import world_point
+from services.mapping.files import write_map
+from services.mapping.grid import GridSettings, OccupancyGrid
+from services.messages import SweepPoint
+from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
+from services.recording import read_recording
+
+log = logging.getLogger("robotd.replay")
+
+
+class ReplayError(ValueError):
+    """The file is not a robotd recording (no configuration, unreadable)."""
+
+
+def _config(toml: str, name: str) -> Config:
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as handle:
+        handle.write(toml)
+    try:
+        return load_config(handle.name)
+    finally:
+        Path(handle.name).unlink(missing_ok=True)
+
+
+def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[str, Any]:
+    """Rebuild the session in ``path`` into ``out_dir``; returns what it found."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such recording")
+    readback = read_recording(path)
+    messages = readback.messages
+    if not messages or messages[0].topic != "/robotd/config":
+        raise ReplayError(f"{path}: not a robotd recording (no /robotd/config first)")
+    cfg = config or _config(messages[0].message["toml"], str(path))
+    enc = cfg.encoders
+    estimator = PoseEstimator(
+        DiffDriveOdometry(math.pi * enc.wheel_diameter_m / enc.ticks_per_rev, enc.track_width_m)
+    )
+    history = PoseHistory()
+    sw = cfg.sweep
+    range_filter = make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha)
+    head = head_geometry(cfg)
+    measured: dict[tuple[int, int, int], SweepPoint] = {}
+    points: list[SweepPoint] = []
+    index: dict[tuple[int, int], int] = {}
+    stations: list[tuple[float, float]] = []
+    anchor: GeoAnchor | None = None
+    samples = 0
+    for item in messages[1:]:
+        m = item.message
+        topic = item.topic
+        if topic == "/raw/wheels":
+            if "left" in m:
+                estimator.wheels(int(m["left"]), int(m["right"]))
+            history.append(estimator.pose(int(m["stamp_ns"])))
+        elif topic == "/raw/compass":
+            if m.get("reset"):
+                estimator.yaw_rad = None
+            elif m.get("absent"):
+                if estimator.yaw_rad is None:
+                    estimator.yaw_rad = 0.0
+            else:
+                estimator.compass(math.radians(90.0 - float(m["heading_deg"])), int(m["stamp_ns"]))
+        elif topic == "/raw/lidar":
+            samples += 1
+        elif topic == "/sweep/step":
+            point = _point(m, history, range_filter, head)
+            measured[(point.station, point.step, point.attempt)] = point
+        elif topic == "/sweep/emit":
+            key = (int(m["station"]), int(m["step"]), int(m["attempt"]))
+            emitted = measured.get(key)
+            if emitted is None:
+                continue
+            slot = (emitted.station, emitted.step)
+            if slot in index:
+                points[index[slot]] = emitted
+            else:
+                index[slot] = len(points)
+                points.append(emitted)
+        elif topic == "/mission/station":
+            stations.append((float(m["x_m"]), float(m["y_m"])))
+        elif topic == "/gps/anchor":
+            anchor = GeoAnchor(m["latitude_deg"], m["longitude_deg"], m["altitude_m"])
+    path_rows = [(p.stamp_ns / 1e9, p.x_m, p.y_m, p.yaw_rad) for p in history.all()[::5]]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = write_session(out_dir, points, path_rows, anchor, stations, COLOUR_RANGE_M)
+    written += [p.name for p in ring_map(out_dir, points)]
+    if readback.truncated:
+        log.warning("recording ends early (%s): replayed up to its last record", readback.error)
+    return {
+        "recording": str(path),
+        "messages": len(messages),
+        "lidar_samples": samples,
+        "points": sum(p.ok for p in points),
+        "steps": len(points),
+        "truncated": readback.truncated,
+        "outputs": sorted(written),
+    }
+
+
+def _point(m: dict[str, Any], history: PoseHistory, range_filter: Any, head: Any) -> SweepPoint:
+    station, step, attempt = int(m["station"]), int(m["step"]), int(m["attempt"])
+    mid_ns = int(m["mid_ns"])
+    pose = history.at(mid_ns)
+    pan, tilt = float(m["pan_deg"]), float(m["tilt_deg"])
+    good = [float(s) for s in m["samples_m"]]
+    first_ns, last_ns = int(m["first_ns"]), int(m["last_ns"])
+    if m.get("failed") or not good:
+        return SweepPoint(
+            mid_ns, station, step, pan, tilt, (), None, math.nan, math.nan, math.nan,
+            pose.x_m, pose.y_m, pose.yaw_rad, first_ns, last_ns, m.get("failed") or "no sample",
+            attempt,
+        )  # fmt: skip
+    distance = range_filter.estimate(good)
+    world = world_point(distance, pan, tilt, head, pose.x_m, pose.y_m, pose.yaw_rad)
+    return SweepPoint(
+        mid_ns, station, step, pan, tilt, tuple(good), distance,
+        float(world[0]), float(world[1]), float(world[2]),
+        pose.x_m, pose.y_m, pose.yaw_rad, first_ns, last_ns, attempt=attempt,
+    )  # fmt: skip
+
+
+def ring_map(out_dir: Path, points: list[SweepPoint]) -> list[Path]:
+    """The occupancy map (PGM + YAML + PNG) of the points on the horizontal ring (tilt 0)."""
+    ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
+    grid = OccupancyGrid(GridSettings())
+    trajectory = []
+    for station in sorted({p.station for p in ring}):
+        mine = [p for p in ring if p.station == station]
+        sx, sy = mine[0].pose_x_m, mine[0].pose_y_m
+        hits = np.array([[p.x_m, p.y_m] for p in mine])
+        grid.update((sx, sy), hits, np.hypot(hits[:, 0] - sx, hits[:, 1] - sy))
+        trajectory.append((mine[0].stamp_ns / 1e9, sx, sy, mine[0].pose_yaw_rad))
+    return write_map(out_dir, grid, trajectory)
+
+
+def export(source: Path, out_dir: Path) -> dict[str, Any]:
+    """PLY, PCD and PGM + YAML from a recording, or from a session directory's cloud.ply."""
+    if source.is_dir():
+        from services.export import atomic_write, pcd_bytes, read_ply
+
+        ply = source / "cloud.ply"
+        if not ply.exists():
+            raise FileNotFoundError(f"{source}: no cloud.ply (not a robotd session directory)")
+        cloud = read_ply(ply.read_bytes())
+        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=-1).astype(np.float64)
+        rgb = np.stack([cloud["red"], cloud["green"], cloud["blue"]], axis=-1)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write(out_dir / "cloud.ply", ply.read_bytes())
+        atomic_write(out_dir / "cloud.pcd", pcd_bytes(xyz, rgb, cloud["station"]))
+        written = ["cloud.ply", "cloud.pcd"]
+        for name in ("map.pgm", "map.yaml"):
+            if (source / name).exists():
+                atomic_write(out_dir / name, (source / name).read_bytes())
+                written.append(name)
+        return {"source": str(source), "points": len(cloud), "outputs": written}
+    summary = replay(source, out_dir)
+    return summary

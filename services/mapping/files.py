@@ -1,0 +1,131 @@
+"""The 2D map's files, each written atomically:
+
+* ``map.pgm`` + ``map.yaml``: ROS map_server format, as ``map_saver`` writes it: binary P5,
+  top row first (highest y), 254 free, 0 occupied, 205 unknown; the YAML gives ``image``,
+  ``resolution`` (m/pixel), ``origin`` (x, y, yaw of the lower-left pixel), ``negate: 0``,
+  ``occupied_thresh: 0.65``, ``free_thresh: 0.196``, ``mode: trinary``.
+* ``map.png``: the same map in grey levels (dark = occupied) with the path in red.
+* ``trajectory.csv``: ``time_s,x_m,y_m,theta_rad`` per scan, the mapper's poses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from services.export import atomic_write
+from services.mapping.grid import OccupancyGrid
+
+Array = np.ndarray[Any, Any]
+
+OCCUPIED_THRESH = 0.65
+FREE_THRESH = 0.196
+FREE, OCCUPIED, UNKNOWN = 254, 0, 205
+
+
+def trinary(grid: OccupancyGrid) -> Array:
+    """Pixels as map_saver writes them (rows bottom-up, like the grid; flip for the file)."""
+    p = grid.probability()
+    image = np.full(grid.shape, UNKNOWN, dtype=np.uint8)
+    seen = grid.known()
+    image[seen & (p < FREE_THRESH)] = FREE
+    image[seen & (p > OCCUPIED_THRESH)] = OCCUPIED
+    return image
+
+
+def pgm_bytes(grid: OccupancyGrid) -> bytes:
+    rows, cols = grid.shape
+    header = f"P5\n# CREATOR: robotd {grid.resolution:.3f} m/pix\n{cols} {rows}\n255\n".encode()
+    return header + np.ascontiguousarray(trinary(grid)[::-1]).tobytes()
+
+
+def yaml_text(grid: OccupancyGrid, image: str = "map.pgm") -> str:
+    ox, oy = grid.origin
+    return (
+        f"image: {image}\n"
+        f"resolution: {grid.resolution:.6f}\n"
+        f"origin: [{ox:.6f}, {oy:.6f}, 0.0]\n"
+        "negate: 0\n"
+        f"occupied_thresh: {OCCUPIED_THRESH}\n"
+        f"free_thresh: {FREE_THRESH}\n"
+        "mode: trinary\n"
+    )
+
+
+def png_bytes(grid: OccupancyGrid, path_xy: Sequence[tuple[float, float]]) -> bytes:
+    """Grey map (white free, black occupied, grey unknown) with the path in red, north up."""
+    p = grid.probability()
+    # Contrast for the eye: free white, unknown map_server's 205 grey, occupied black.
+    grey = np.interp(p, (0.0, FREE_THRESH, 0.5, OCCUPIED_THRESH, 1.0), (255, 250, 205, 60, 0))
+    grey = np.where(grid.known(), grey, 205.0).astype(np.uint8)
+    image = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    if len(path_xy) >= 2:
+        cells = grid.to_cells(np.asarray(path_xy, dtype=np.float64)) - 0.5
+        pts = np.round(cells * 16).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(image, [pts], False, (0, 0, 255), 1, cv2.LINE_AA, 4)
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[::-1]))
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise RuntimeError("PNG encoding failed")
+    return bytes(encoded.tobytes())
+
+
+def trajectory_csv(trajectory: Sequence[tuple[float, float, float, float]]) -> bytes:
+    lines = ["time_s,x_m,y_m,theta_rad"]
+    lines += [f"{t:.6f},{x:.5f},{y:.5f},{th:.6f}" for t, x, y, th in trajectory]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def write_map(
+    out_dir: Path, grid: OccupancyGrid, trajectory: Sequence[tuple[float, float, float, float]]
+) -> list[Path]:
+    """Write map.pgm, map.yaml, map.png and trajectory.csv into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {
+        "map.pgm": pgm_bytes(grid),
+        "map.yaml": yaml_text(grid).encode(),
+        "map.png": png_bytes(grid, [(x, y) for _, x, y, _ in trajectory]),
+        "trajectory.csv": trajectory_csv(trajectory),
+    }
+    written = []
+    for name, data in files.items():
+        atomic_write(out_dir / name, data)
+        written.append(out_dir / name)
+    return written
+
+
+def read_pgm(data: bytes) -> Array:
+    """Pixels of a binary P5 PGM (for tests and for loading a saved map)."""
+    parts: list[bytes] = []
+    rest = data
+    while len(parts) < 4:
+        line, rest = rest.split(b"\n", 1)
+        if line.startswith(b"#"):
+            continue
+        parts.extend(line.split())
+    width, height = int(parts[1]), int(parts[2])
+    image: Array = np.frombuffer(rest[: width * height], dtype=np.uint8).reshape(height, width)
+    return image
+
+
+def wall_agreement(
+    grid: OccupancyGrid, distance_to_walls: Any, *, tolerance_m: float | None = None
+) -> dict[str, float]:
+    """How well the occupied cells match true surfaces: the fraction of occupied cells
+    within ``tolerance_m`` (default 1.5 cells) of a true surface, and their RMS distance."""
+    tol = 1.5 * grid.resolution if tolerance_m is None else tolerance_m
+    rows, cols = np.nonzero(trinary(grid) == OCCUPIED)
+    if not len(rows):
+        return {"occupied_cells": 0, "within_tolerance": 0.0, "rms_m": math.nan}
+    centres = grid.cell_centres(rows, cols)
+    d = np.asarray(distance_to_walls(centres), dtype=np.float64)
+    return {
+        "occupied_cells": len(d),
+        "within_tolerance": float(np.mean(d <= tol)),
+        "tolerance_m": tol,
+        "rms_m": float(np.sqrt(np.mean(d * d))),
+    }

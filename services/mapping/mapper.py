@@ -1,0 +1,136 @@
+"""The 2D mapper: match each scan to the map, then add it to the map (seed 000's loop).
+
+A :class:`Scan` is one revolution of a 2D lidar: ranges in metres with their beam angles
+(radians, counter-clockwise, 0 = the lidar's forward axis). The mapper tracks the pose of the
+robot's base (x east, y north, metres; theta counter-clockwise from east, radians); the lidar
+sits ``sensor_offset`` (x forward, y left, metres) from the base, as on the BreezySLAM rover
+(145 mm ahead of the wheel axis).
+
+Odometry is optional: with it, each scan's first guess is the last pose moved by the
+odometry increment (and, if the matcher has prior weights, pulled toward it); without it, the
+last pose moved by the last scan's matched motion (constant velocity). The first scan is put into the map at the starting pose.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.mapping.grid import GridSettings, OccupancyGrid
+from services.mapping.matcher import Match, MatchSettings, ScanMatcher
+
+Array = np.ndarray[Any, Any]
+Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One 2D scan: ranges (metres; 0, nan or out of limits = no return) and angles (rad)."""
+
+    ranges_m: Array
+    angles_rad: Array
+    time_s: float = 0.0
+    min_range_m: float = 0.02
+    max_range_m: float = 5.6
+
+    def valid(self) -> Array:
+        r = self.ranges_m
+        ok: Array = np.isfinite(r) & (r >= self.min_range_m) & (r <= self.max_range_m)
+        return ok
+
+
+def compose(a: Pose, b: Pose) -> Pose:
+    """``a`` then ``b`` (b expressed in a's frame)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2]))
+
+
+def relative(a: Pose, b: Pose) -> Pose:
+    """``b`` expressed in ``a``'s frame (the inverse of :func:`compose`)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2]))
+
+
+def wrap(angle: float) -> float:
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+@dataclass
+class MapperStats:
+    scans: int = 0
+    #: Seconds per scan for the whole update (match + ray update + Eq. 1).
+    seconds: list[float] = field(default_factory=list)
+    last_match: Match | None = None
+
+
+class Mapper:
+    """Occupancy grid + scan matcher + trajectory; ``add`` one scan at a time."""
+
+    def __init__(
+        self,
+        grid: GridSettings | None = None,
+        match: MatchSettings | None = None,
+        *,
+        start: Pose = (0.0, 0.0, 0.0),
+        sensor_offset: tuple[float, float] = (0.0, 0.0),
+        update_map: bool = True,
+        settle_scans: int = 1,
+    ) -> None:
+        self.grid = OccupancyGrid(grid)
+        self.matcher = ScanMatcher(match)
+        self.pose: Pose = start
+        self.sensor_offset = sensor_offset
+        self.update_map = update_map
+        #: The first scans go into the map at the start pose unmatched: the map frame is
+        #: their average, not one noisy scan (a robot stands still while it starts up).
+        self.settle_scans = max(1, settle_scans)
+        self.velocity: Pose = (0.0, 0.0, 0.0)
+        self.trajectory: list[tuple[float, float, float, float]] = []
+        self.stats = MapperStats()
+
+    def points(self, scan: Scan) -> tuple[Array, Array]:
+        """Valid beams as (N, 2) points in the base frame, and their ranges."""
+        ok = scan.valid()
+        r = scan.ranges_m[ok]
+        a = scan.angles_rad[ok]
+        pts = np.stack(
+            [self.sensor_offset[0] + r * np.cos(a), self.sensor_offset[1] + r * np.sin(a)], axis=-1
+        )
+        return pts, r
+
+    def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
+        """Localise ``scan`` (given the odometry increment since the last scan), then map it."""
+        started = time.perf_counter()
+        pts, ranges = self.points(scan)
+        # Without odometry the guess is a constant-velocity prediction: the last scan's
+        # matched motion again (zero for a sensor standing still).
+        guess = compose(self.pose, self.velocity if odometry is None else odometry)
+        if self.stats.scans >= self.settle_scans and len(pts) >= 3:
+            result = self.matcher.match(self.grid, pts, guess, prior=guess)
+            self.stats.last_match = result
+            self.velocity = relative(self.pose, result.pose)
+            self.pose = result.pose
+        else:
+            self.pose = guess
+        if self.update_map and len(pts):
+            self.insert(pts, ranges)
+        self.stats.scans += 1
+        self.stats.seconds.append(time.perf_counter() - started)
+        self.trajectory.append((scan.time_s, *self.pose))
+        return self.pose
+
+    def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
+        """Add base-frame points to the map at ``pose`` (default: the current pose)."""
+        x, y, th = self.pose if pose is None else pose
+        c, s = math.cos(th), math.sin(th)
+        world = np.empty_like(pts)
+        world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
+        world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
+        ox, oy = self.sensor_offset
+        sensor = (x + c * ox - s * oy, y + s * ox + c * oy)
+        self.grid.update(sensor, world, ranges)

@@ -1,0 +1,228 @@
+"""Scan-to-map localisation: Gauss-Newton on the interpolated map, coarse to fine.
+
+Seed 000 matched scans to the map with ICP and notes that the LI update does not depend on
+the matcher. robotd matches each scan to the occupancy map itself the way Hector SLAM does
+(Kohlbrecher et al. 2011) rather than with ICP, because:
+
+* the map *is* the lateral-inhibited grid: matching against it is what puts LI in the loop
+  (an ICP against stored points would never see the filter);
+* it needs no nearest-neighbour search and no map point set: one bilinear lookup and its
+  analytic gradient per beam per iteration, about 30 us for 682 beams in numpy, so the whole
+  update (match + ray update + Eq. 1) fits in 3 ms at 4 cm cells;
+* it is sub-cell accurate (bilinear interpolation) and has a wide basin when started on the
+  2x and 4x coarser levels of the map, which is what odometry-free matching needs.
+
+The cost is Hector's, sum_i (1 - M(S_i(xi)))^2 with M the occupancy probability of the
+inhibited map, plus, when a prior pose is given (odometry), a quadratic pull toward it with
+weights in 1/m^2 and 1/rad^2 (Cartographer's translation/rotation weights do the same).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.mapping.grid import OccupancyGrid
+
+Array = np.ndarray[Any, Any]
+_DIAG = np.diag_indices(3)
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    """Iterations per pyramid level (coarsest first) and the convergence limits."""
+
+    iterations: tuple[int, ...] = (3, 3, 5)
+    #: Stop a level when a step moves less than this (metres) and this (radians).
+    tolerance_m: float = 1e-4
+    tolerance_rad: float = 2e-5
+    #: Largest rotation one iteration may take (Hector clamps to 0.2 rad).
+    max_step_rad: float = 0.2
+    #: Prior weights (dimensionless cost per m^2 and per rad^2, scaled by beam count).
+    prior_weight_xy: float = 0.0
+    prior_weight_theta: float = 0.0
+    #: Heading search on the coarsest level before Gauss-Newton: +- this many degrees.
+    search_deg: float = 0.0
+    search_step_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class Match:
+    """The pose found (world metres, radians) and how well the scan fits."""
+
+    x: float
+    y: float
+    theta: float
+    #: Mean map probability under the scan's endpoints (1.0 = every beam on a wall).
+    score: float
+    iterations: int
+    #: 3 x 3 Gauss-Newton Hessian (information) at the solution, finest level.
+    hessian: Array
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.theta)
+
+
+def _sample(field: Array, uv: Array) -> tuple[Array, Array, Array]:
+    """Bilinear value and gradient (per cell) of ``field`` at (N, 2) continuous cell coords.
+
+    ``uv[:, 0]`` is the column, ``uv[:, 1]`` the row coordinate, cell centres at integers.
+    Points beyond the edge read the edge (the grid always extends past every mapped cell).
+    """
+    rows, cols = field.shape
+    uv = np.minimum(np.maximum(uv, 0.0), (cols - 1.000001, rows - 1.000001))
+    cell = uv.astype(np.intp)
+    frac = uv - cell
+    fu, fv = frac[:, 0], frac[:, 1]
+    corners = np.take(field, (cell[:, 1] * cols + cell[:, 0])[:, None] + (0, 1, cols, cols + 1))
+    m00, m01, m10, m11 = corners.T
+    d_top = m01 - m00
+    d_bottom = m11 - m10
+    top = m00 + fu * d_top
+    dv = (m10 + fu * d_bottom) - top
+    value = top + fv * dv
+    du = d_top + fv * (d_bottom - d_top)
+    return value, du, dv
+
+
+def _solve3(h: Array, g: Array) -> tuple[float, float, float] | None:
+    """Solve the 3 x 3 symmetric system ``h x = g`` (Cramer's rule; numpy's solve costs
+    more in call overhead than the arithmetic); None when singular."""
+    a, b, c = h[0, 0], h[0, 1], h[0, 2]
+    d, e, f = h[1, 1], h[1, 2], h[2, 2]
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    if not math.isfinite(det) or abs(det) < 1e-300:
+        return None
+    g0, g1, g2 = g[0], g[1], g[2]
+    x0 = (g0 * (d * f - e * e) - b * (g1 * f - e * g2) + c * (g1 * e - d * g2)) / det
+    x1 = (a * (g1 * f - e * g2) - g0 * (b * f - e * c) + c * (b * g2 - g1 * c)) / det
+    x2 = (a * (d * g2 - g1 * e) - b * (b * g2 - g1 * c) + g0 * (b * e - d * c)) / det
+    return float(x0), float(x1), float(x2)
+
+
+class ScanMatcher:
+    """Finds the pose at which a scan (points in the sensor frame) best fits the map."""
+
+    def __init__(self, settings: MatchSettings | None = None) -> None:
+        self.settings = settings or MatchSettings()
+
+    def match(
+        self,
+        grid: OccupancyGrid,
+        points: Array,
+        guess: tuple[float, float, float],
+        *,
+        prior: tuple[float, float, float] | None = None,
+    ) -> Match:
+        """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit."""
+        s = self.settings
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        x, y, th = guess
+        n = max(1, len(pts))
+        levels = min(grid.levels, len(s.iterations))
+        total = 0
+        hessian = np.eye(3)
+        score = 0.0
+        score_field = np.zeros(1)
+        use_prior = prior is not None and bool(s.prior_weight_xy or s.prior_weight_theta)
+        prior_x, prior_y, prior_th = prior if prior is not None else guess
+        w = np.array([s.prior_weight_xy, s.prior_weight_xy, s.prior_weight_theta]) * n
+        if s.search_deg > 0:
+            th = self._search_heading(grid, pts, (x, y, th), levels - 1)
+        for level in range(levels - 1, -1, -1):
+            field = grid.pyramid[level]
+            cell = grid.resolution * (1 << level)
+            # Coarse levels see blocks of 2^level cells: every 2^level-th beam is enough.
+            scale = 1.0 / cell  # cells per metre at this level
+            sub = pts[:: 1 << level] * scale  # beams in cells, base frame
+            # Levenberg-Marquardt on Hector's cost: a step that raises the cost is undone
+            # and retried with more damping, so a weak, young map cannot throw the pose
+            # metres away; translation steps are also held to one cell of the level.
+            damping = 1e-3
+            best_cost = math.inf
+            best = (x, y, th)
+            h = np.eye(3)
+            g = np.zeros(3)
+            for _ in range(s.iterations[levels - 1 - level]):
+                c, sn = math.cos(th), math.sin(th)
+                q = sub @ np.array(((c, sn), (-sn, c)))  # rotated beams, cells
+                shift = ((x - grid.origin[0]) * scale - 0.5, (y - grid.origin[1]) * scale - 0.5)
+                uv = q + shift
+                m, du, dv = _sample(field, uv)
+                r = 1.0 - m
+                cost = float(r @ r)
+                if use_prior:
+                    dth_prior = math.atan2(math.sin(prior_th - th), math.cos(prior_th - th))
+                    cost += float(
+                        w[0] * ((prior_x - x) ** 2 + (prior_y - y) ** 2) + w[2] * dth_prior**2
+                    )
+                total += 1
+                if cost > best_cost:
+                    x, y, th = best  # reject: back to the best pose, damp harder
+                    damping *= 10.0
+                else:
+                    best_cost, best = cost, (x, y, th)
+                    score_field = m
+                    damping = max(damping / 3.0, 1e-6)
+                    # d(cost terms)/d(x, y, theta): gradient per metre, and per radian
+                    # through the beam rotated a quarter turn (in cells).
+                    jac = np.stack((du * scale, dv * scale, dv * q[:, 0] - du * q[:, 1]))
+                    h = jac @ jac.T
+                    g = jac @ r
+                    if use_prior:
+                        h[np.diag_indices(3)] += w
+                        g += w * np.array([prior_x - x, prior_y - y, dth_prior])
+                    hessian = h
+                lhs = h.copy()
+                lhs[_DIAG] += damping * (lhs[_DIAG] + 1e-9)
+                solved = _solve3(lhs, g)
+                if solved is None:
+                    break
+                sx, sy, sth = solved
+                moved = math.hypot(sx, sy)
+                if moved > cell:
+                    sx, sy = sx * cell / moved, sy * cell / moved
+                sth = max(-s.max_step_rad, min(s.max_step_rad, sth))
+                # Coarse levels only need to bring the pose into the next level's basin.
+                if moved < s.tolerance_m * (1 << level) and abs(sth) < s.tolerance_rad * (
+                    1 << level
+                ):
+                    break
+                x, y, th = best[0] + sx, best[1] + sy, best[2] + sth
+            x, y, th = best
+            score = float(score_field.mean())
+        th = math.atan2(math.sin(th), math.cos(th))
+        return Match(x, y, th, score, total, hessian)
+
+    def _search_heading(
+        self, grid: OccupancyGrid, pts: Array, guess: tuple[float, float, float], level: int
+    ) -> float:
+        """Best heading within +-search_deg of the guess on the coarsest level.
+
+        Gauss-Newton's rotational basin is a few degrees; a robot turning on slipping
+        wheels (BreezySLAM's exp2 odometry turns twice as far as the map does) needs more.
+        """
+        s = self.settings
+        sub = pts[:: 1 << level]
+        offsets = np.radians(np.arange(-s.search_deg, s.search_deg + 1e-9, s.search_step_deg))
+        # All candidate headings in one lookup: (headings, beams).
+        heads = guess[2] + offsets[:, None]
+        c, sn = np.cos(heads), np.sin(heads)
+        wx = c * sub[:, 0] - sn * sub[:, 1] + guess[0]
+        wy = sn * sub[:, 0] + c * sub[:, 1] + guess[1]
+        scale = 1.0 / (grid.resolution * (1 << level))
+        uv = np.stack(
+            ((wx - grid.origin[0]) * scale - 0.5, (wy - grid.origin[1]) * scale - 0.5), axis=-1
+        )
+        value, _, _ = _sample(grid.pyramid[level], uv.reshape(-1, 2))
+        scores = value.reshape(len(offsets), -1).mean(axis=1)
+        best = int(np.argmax(scores))
+        # Keep the guess unless another heading is clearly better (flat maps, corridors).
+        centre = int(np.argmin(np.abs(offsets)))
+        if scores[best] <= scores[centre] + 1e-3:
+            return guess[2]
+        return guess[2] + float(offsets[best])

@@ -1,0 +1,390 @@
+"""Crash-safe MCAP recording of every raw reading, and reading it back.
+
+Files: ``<state dir>/recordings/robotd-<UTC time>.mcap``, one per run, rotated when a file
+reaches ``max_file_mb`` or ``max_file_minutes``; the oldest are deleted once all of them
+together pass ``keep_mb``. Each message is JSON with a declared JSON schema (MCAP
+``jsonschema`` encoding), so Foxglove and Lichtblick open the files and so does
+:func:`read_recording` (the ``mcap`` package).
+
+Topics (``stamp_ns`` is the daemon's monotonic clock; ``seq`` orders everything):
+
+* ``/robotd/config``: the configuration as TOML, first in every file;
+* ``/raw/lidar``: every LIDAR-Lite sample: station, step, attempt, distance (None on a
+  failure), signal strength, status/reason;
+* ``/raw/servo``: every pan/tilt command; ``/raw/wheels``: encoder ticks at every pose update;
+  ``/raw/compass``: every heading read (degrees) with its raw field (uT) when there is one;
+* ``/raw/nmea``: every chunk read from the GPS port, as received;
+* ``/raw/motion``: motion-gate state changes; ``/raw/camera``: one JPEG frame every
+  ``camera_every_s`` (foxglove.CompressedImage);
+* ``/sweep/step``: each step measured (samples, filtered range, pose used);
+  ``/sweep/emit``: which attempt of a step became final; ``/mission/station``: station poses;
+  ``/gps/anchor``: the anchor of the local frame.
+
+Crash safety: the writer does not chunk (a chunk lives in memory until it closes); every
+record goes straight to the file, which is flushed and fsynced at least every ``flush_s``,
+so after a power cut the file reads back, by :func:`read_recording`, up to the last flush.
+A full disk (or any write error) stops recording with an error-level log; the daemon keeps
+sweeping and streaming and reports itself degraded.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import datetime as dt
+import errno
+import json
+import logging
+import os
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+log = logging.getLogger("robotd.recording")
+
+_OBJECT = {"type": "object"}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "/robotd/config": {
+        "title": "robotd.Config",
+        "type": "object",
+        "properties": {"toml": {"type": "string"}, "version": {"type": "string"}},
+    },
+    "/raw/lidar": {
+        "title": "robotd.LidarSample",
+        "type": "object",
+        "properties": {
+            "stamp_ns": {"type": "integer"},
+            "station": {"type": "integer"},
+            "step": {"type": "integer"},
+            "attempt": {"type": "integer"},
+            "distance_m": {"type": ["number", "null"]},
+            "strength": {"type": ["integer", "null"]},
+            "reason": {"type": "string"},
+        },
+    },
+    "/raw/servo": {"title": "robotd.ServoCommand", **_OBJECT},
+    "/raw/wheels": {"title": "robotd.WheelTicks", **_OBJECT},
+    "/raw/compass": {"title": "robotd.CompassRead", **_OBJECT},
+    "/raw/nmea": {"title": "robotd.NmeaChunk", **_OBJECT},
+    "/raw/motion": {"title": "robotd.MotionEvent", **_OBJECT},
+    "/raw/camera": {
+        "title": "foxglove.CompressedImage",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+    "/sweep/step": {"title": "robotd.SweepStep", **_OBJECT},
+    "/sweep/emit": {"title": "robotd.SweepEmit", **_OBJECT},
+    "/mission/station": {"title": "robotd.Station", **_OBJECT},
+    "/gps/anchor": {"title": "robotd.GeoAnchor", **_OBJECT},
+}
+
+
+@dataclass(frozen=True)
+class RecordingSettings:
+    directory: Path
+    flush_s: float = 1.0
+    max_file_mb: float = 256.0
+    max_file_minutes: float = 60.0
+    keep_mb: float = 4096.0
+    camera_every_s: float = 1.0
+
+
+class Recorder:
+    """Writes raw readings to rotating MCAP files; :meth:`record` never raises.
+
+    ``opener`` opens a file for binary writing (tests inject one that fills up).
+    """
+
+    def __init__(
+        self,
+        settings: RecordingSettings,
+        *,
+        config_toml: str = "",
+        clock_ns: Any = time.monotonic_ns,
+        opener: Any = None,
+    ) -> None:
+        self.settings = settings
+        self.config_toml = config_toml
+        self.clock_ns = clock_ns
+        self._opener = opener or (lambda path: open(path, "xb"))  # noqa: SIM115
+        self.error = ""
+        self.messages = 0
+        self.dropped = 0
+        self.files: list[Path] = []
+        self.counts: Counter[str] = Counter()
+        self._seq = 0
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._opened_s = 0.0
+        self._last_flush_s = 0.0
+        self._last_camera_s = -1e18
+        self._open()
+
+    @property
+    def path(self) -> Path | None:
+        return self.files[-1] if self.files else None
+
+    @property
+    def healthy(self) -> bool:
+        return not self.error
+
+    # ------------------------------------------------------------------ files
+
+    def _open(self) -> None:
+        directory = self.settings.directory
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            name = dt.datetime.now(dt.UTC).strftime("robotd-%Y%m%d-%H%M%S-%f.mcap")
+            path = directory / name
+            self._file = self._opener(path)
+            writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
+            writer.start(profile="", library="robotd")
+            self._writer = writer
+            self._channels = {}
+            for topic, schema in SCHEMAS.items():
+                schema_id = writer.register_schema(
+                    name=str(schema["title"]),
+                    encoding="jsonschema",
+                    data=json.dumps(schema).encode(),
+                )
+                self._channels[topic] = writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema_id
+                )
+            self.files.append(path)
+            self._opened_s = time.monotonic()
+            self._write("/robotd/config", self.clock_ns(), {"toml": self.config_toml})
+            self._flush()
+            log.info("recording to %s", path)
+        except OSError as exc:
+            self._fail(exc)
+        self._prune()
+
+    def _rotate_if_due(self) -> None:
+        if self._file is None:
+            return
+        s = self.settings
+        size_mb = self._file.tell() / 1e6
+        age_min = (time.monotonic() - self._opened_s) / 60.0
+        if size_mb >= s.max_file_mb or age_min >= s.max_file_minutes:
+            self._close_file()
+            self._open()
+
+    def _prune(self) -> None:
+        """Delete the oldest recordings while all of them together pass ``keep_mb``."""
+        try:
+            existing = sorted(self.settings.directory.glob("robotd-*.mcap"))
+            total = sum(p.stat().st_size for p in existing)
+            current = self.path
+            for old in existing:
+                if total <= self.settings.keep_mb * 1e6 or old == current:
+                    break
+                total -= old.stat().st_size
+                old.unlink()
+                log.info("recording deleted to keep %g MB: %s", self.settings.keep_mb, old.name)
+        except OSError as exc:
+            log.warning("recording: pruning failed error=%s", exc)
+
+    # ------------------------------------------------------------------ writing
+
+    def record(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None:
+        """Record one message (``seq`` and ``stamp_ns`` added); drops it after a failure."""
+        if self._writer is None:
+            self.dropped += 1
+            return
+        try:
+            self._write(topic, stamp_ns, payload)
+            now = time.monotonic()
+            if now - self._last_flush_s >= self.settings.flush_s:
+                self._flush()
+                self._rotate_if_due()
+        except OSError as exc:
+            self._fail(exc)
+
+    def camera(self, stamp_ns: int, image: Any, now_s: float) -> None:
+        """One camera frame as JPEG, at most every ``camera_every_s``."""
+        if self._writer is None or now_s - self._last_camera_s < self.settings.camera_every_s:
+            return
+        import cv2
+
+        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+        if not ok:
+            return
+        self._last_camera_s = now_s
+        self.record(
+            "/raw/camera",
+            stamp_ns,
+            {
+                "timestamp": {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000},
+                "frame_id": "camera",
+                "data": base64.b64encode(jpeg.tobytes()).decode(),
+                "format": "jpeg",
+            },
+        )
+
+    def _write(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None:
+        assert self._writer is not None
+        self._seq += 1
+        body = {"seq": self._seq, "stamp_ns": stamp_ns, **payload}
+        stamp = max(0, int(stamp_ns))
+        self._writer.add_message(
+            channel_id=self._channels[topic],
+            log_time=stamp,
+            publish_time=stamp,
+            sequence=self._seq & 0xFFFFFFFF,
+            data=json.dumps(body, separators=(",", ":")).encode(),
+        )
+        self.messages += 1
+        self.counts[topic] += 1
+
+    def _flush(self) -> None:
+        if self._file is None:
+            return
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._last_flush_s = time.monotonic()
+
+    def flush(self) -> None:
+        try:
+            self._flush()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        what = "disk full" if exc.errno == errno.ENOSPC else "write failed"
+        self.error = f"{what}: {exc.strerror or exc} (errno {exc.errno})"
+        log.error(
+            "recording stopped: %s file=%s messages=%d; sweeping and streaming go on",
+            self.error,
+            self.path,
+            self.messages,
+        )
+        self._writer = None
+        if self._file is not None:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
+
+    def _close_file(self) -> None:
+        if self._writer is not None and self._file is not None:
+            try:
+                self._writer.finish()  # type: ignore[no-untyped-call]
+                self._flush()
+                self._file.close()
+            except OSError as exc:
+                self._fail(exc)
+        self._writer = None
+        self._file = None
+
+    def close(self) -> None:
+        """Finish the file (summary and footer), flush, close."""
+        self._close_file()
+
+
+class RawRecorder(Protocol):
+    """What the services record through (a :class:`Recorder` or a :class:`NullRecorder`)."""
+
+    def record(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None: ...
+
+    def camera(self, stamp_ns: int, image: Any, now_s: float) -> None: ...
+
+
+class NullRecorder:
+    """Recording switched off: same interface, records nothing."""
+
+    error = ""
+    messages = 0
+    dropped = 0
+    healthy = True
+    path: Path | None = None
+
+    def record(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None:
+        return None
+
+    def camera(self, stamp_ns: int, image: Any, now_s: float) -> None:
+        return None
+
+    def flush(self) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+@dataclass(frozen=True)
+class Recorded:
+    topic: str
+    log_time_ns: int
+    message: dict[str, Any]
+
+
+@dataclass
+class Readback:
+    messages: list[Recorded]
+    #: True when the file ended before its footer (a power cut, SIGKILL, a full disk).
+    truncated: bool
+    error: str = ""
+
+
+def read_recording(path: Path) -> Readback:
+    """Every message of a recording in file order; a truncated file reads up to its end."""
+    messages: list[Recorded] = []
+    truncated = False
+    error = ""
+    with path.open("rb") as stream:
+        reader = NonSeekingReader(stream, validate_crcs=True)
+        try:
+            for _schema, channel, message in reader.iter_messages():
+                messages.append(Recorded(channel.topic, message.log_time, json.loads(message.data)))
+        except (McapError, EOFError, ValueError, json.JSONDecodeError) as exc:
+            truncated = True
+            error = f"{type(exc).__name__}: {exc}"
+    return Readback(messages, truncated, error)
+
+
+def iter_recordings(directory: Path) -> Iterator[Path]:
+    yield from sorted(directory.glob("robotd-*.mcap"))
+
+
+def enospc_opener(limit_bytes: int) -> Any:
+    """A file opener whose files fail with ENOSPC after ``limit_bytes`` (tests, faults)."""
+
+    class _Full:
+        def __init__(self, path: Path) -> None:
+            self._f = open(path, "xb")  # noqa: SIM115
+            self._written = 0
+
+        def write(self, data: bytes) -> int:
+            if self._written + len(data) > limit_bytes:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self._written += len(data)
+            return self._f.write(data)
+
+        def tell(self) -> int:
+            return self._f.tell()
+
+        def flush(self) -> None:
+            self._f.flush()
+
+        def fileno(self) -> int:
+            return self._f.fileno()
+
+        def close(self) -> None:
+            self._f.close()
+
+    return _Full

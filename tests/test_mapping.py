@@ -1,0 +1,168 @@
+"""The 2D mapper: Eq. 1, window == whole grid, scan matching, the log readers, the map files."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot.sim.scanner import SimScanner, urg_angles
+from robot.sim.scenarios import scenario
+from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel, lateral_inhibition
+from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
+from services.mapping.mapper import Mapper, Scan, compose, relative
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+POSE = (1.6, 1.2, math.radians(15.0))
+
+
+def shared(name: str) -> Path:
+    path = DATA / name
+    if not path.exists():
+        pytest.fail(f"shared data file missing: {path} (see ../shared/data/README.md)")
+    return path
+
+
+def room_scans(count: int, seed: int = 0) -> list[Scan]:
+    scanner = SimScanner(scenario("room", seed).world, POSE, 0.8, seed=seed)
+    angles = urg_angles()
+    return [Scan(scanner.scan_mm(k / 12) / 1000.0, angles, k / 12) for k in range(count)]
+
+
+# ---------------------------------------------------------------------- Eq. 1
+
+
+def test_kernel_is_seed_000_eq_1() -> None:
+    k = inhibition_kernel()
+    assert k[1, 1] == 1.0
+    assert np.all(k[[0, 0, 0, 1, 1, 2, 2, 2], [0, 1, 2, 0, 2, 0, 1, 2]] == np.float32(-1 / 20))
+
+
+def test_lateral_inhibition_hand_computed() -> None:
+    impulse = np.zeros((5, 5), dtype=np.float32)
+    impulse[2, 2] = 1.0
+    out = lateral_inhibition(impulse)
+    assert out[2, 2] == pytest.approx(1.0)
+    assert out[1, 1] == pytest.approx(-0.05) and out[2, 3] == pytest.approx(-0.05)
+    assert out[0, 0] == 0.0
+    uniform = np.full((4, 4), 2.0, dtype=np.float32)
+    out = lateral_inhibition(uniform)
+    assert out[1, 1] == pytest.approx(2.0 - 8 * 0.1)  # interior: gain 0.6
+    assert out[0, 0] == pytest.approx(2.0 - 3 * 0.1)  # corner: three neighbours, 0 beyond
+    assert out[0, 1] == pytest.approx(2.0 - 5 * 0.1)  # edge: five neighbours
+    # A wall one cell thick beside free space keeps its value; its free side is pushed down.
+    wall = np.array([[-2, 3.5, 0]] * 3, dtype=np.float32)
+    out = lateral_inhibition(wall)
+    assert out[1, 1] == pytest.approx(3.5 - (2 * 3.5 + 3 * -2 + 3 * 0) / 20)
+    assert out[1, 0] == pytest.approx(-2 - (2 * -2 + 3 * 3.5) / 20)
+
+
+@pytest.mark.parametrize("field", ["endpoints", "occupancy"])
+def test_window_update_equals_whole_grid(field: str) -> None:
+    mapper = Mapper(GridSettings(field=field), start=POSE)  # type: ignore[arg-type]
+    for scan in room_scans(6):
+        mapper.add(scan)
+    grid = mapper.grid
+    # Eq. 1 kept only on the windows scans touched == Eq. 1 over the whole grid.
+    np.testing.assert_allclose(grid.inhibited, lateral_inhibition(grid.evidence), atol=1e-6)
+    whole = copy.deepcopy(grid)
+    whole._refresh(0, 0, *whole.shape)
+    for level, (windowed, full) in enumerate(zip(grid.pyramid, whole.pyramid, strict=True)):
+        np.testing.assert_allclose(windowed, full, atol=1e-6, err_msg=f"level {level}")
+
+
+def test_grid_grows_and_keeps_what_it_had() -> None:
+    grid = OccupancyGrid()
+    grid.update((0.0, 0.0), np.array([[1.0, 0.0]]), np.array([1.0]))
+    grid.update((0.0, 0.0), np.array([[20.0, -15.0]]), np.array([25.0]))
+    assert grid.shape[1] * grid.resolution > 20.0
+    col, row = (grid.to_cells(np.array([[1.0, 0.0]]))[0]).astype(int)
+    assert grid.evidence[row, col] == pytest.approx(0.85)  # the first scan's hit, moved
+
+
+def test_fixed_extent_drops_and_counts() -> None:
+    grid = OccupancyGrid(GridSettings(extent=(-1.0, -1.0, 1.0, 1.0)))
+    grid.update((0.0, 0.0), np.array([[0.5, 0.0], [5.0, 0.0]]), np.array([0.5, 5.0]))
+    assert grid.dropped_beams == 1
+
+
+def test_bad_settings_name_the_setting() -> None:
+    with pytest.raises(ValueError, match="resolution_m"):
+        OccupancyGrid(GridSettings(resolution_m=0.0))
+
+
+# ---------------------------------------------------------------------- matching
+
+
+def test_matcher_recovers_a_known_offset() -> None:
+    scans = room_scans(14, seed=3)
+    mapper = Mapper(start=POSE, settle_scans=12)
+    for scan in scans[:12]:
+        mapper.add(scan)
+    pts, _ = mapper.points(scans[13])
+    guess = compose(POSE, (0.05, 0.03, math.radians(1.1)))
+    found = mapper.matcher.match(mapper.grid, pts, guess)
+    error = relative(POSE, found.pose)
+    assert math.hypot(error[0], error[1]) < 0.005
+    assert abs(math.degrees(error[2])) < 0.1
+
+
+def test_pose_algebra_round_trips() -> None:
+    a, b = (1.0, -2.0, 0.7), (0.3, 0.1, -0.2)
+    c = compose(a, b)
+    np.testing.assert_allclose(relative(a, c), b, atol=1e-12)
+
+
+# ---------------------------------------------------------------------- logs
+
+
+def test_breezyslam_reader_on_exp2() -> None:
+    scans = list(read_breezyslam(shared("breezyslam_exp2.dat")))
+    assert len(scans) == 641
+    first = scans[0].scan
+    assert len(first.ranges_m) == 682
+    assert math.degrees(first.angles_rad[0]) == pytest.approx(-120.0)
+    assert math.degrees(first.angles_rad[-1]) == pytest.approx(120.0)
+    assert scans[-1].scan.time_s - first.time_s == pytest.approx(63.2, abs=0.1)
+    zeros = np.mean([np.mean(s.scan.ranges_m == 0) for s in scans])
+    assert 0.5 < zeros < 0.56  # README: 52-55 % of readings are 0
+    # Integrated odometry: README's +79 degrees over exp2.
+    pose = (0.0, 0.0, 0.0)
+    for s in scans[1:]:
+        assert s.odometry is not None
+        pose = compose(pose, s.odometry)
+    assert math.degrees(pose[2]) == pytest.approx(79.2, abs=0.5)
+
+
+def test_carmen_reader_on_intel() -> None:
+    scans = list(read_carmen(shared("intel-corrected.log.gz")))
+    assert len(scans) == 910
+    assert all(len(s.scan.ranges_m) == 180 for s in scans)
+    assert math.degrees(scans[0].scan.angles_rad[0]) == pytest.approx(-90.0)
+    assert all(s.reference is not None for s in scans)
+    # README: odometry disagrees with the corrected relative pose by 7.1 cm / 1.9 deg median.
+    t, r = [], []
+    for a, b in itertools.pairwise(scans):
+        assert a.reference and b.reference and b.odometry
+        e = relative(relative(a.reference, b.reference), b.odometry)
+        t.append(math.hypot(e[0], e[1]))
+        r.append(abs(math.degrees(e[2])))
+    assert float(np.median(t)) == pytest.approx(0.071, abs=0.005)
+    assert float(np.median(r)) == pytest.approx(1.9, abs=0.1)
+
+
+def test_bad_log_lines_are_named(tmp_path: Path) -> None:
+    bad = tmp_path / "short.dat"
+    bad.write_text("1 2 3\n")
+    with pytest.raises(LogFormatError, match=r"short\.dat:1: expected 707 tokens, got 3"):
+        list(read_breezyslam(bad))
+    carmen = tmp_path / "bad.log"
+    carmen.write_text("# comment\nFLASER 3 1.0 2.0\n")
+    with pytest.raises(LogFormatError, match=r"bad\.log:2"):
+        list(read_carmen(carmen))
+    with pytest.raises(FileNotFoundError, match="no such log"):
+        list(read_carmen(tmp_path / "missing.log"))
