@@ -174,7 +174,7 @@ class Daemon:
             return
         opener = None
         if self.config.emulated and "recording.disk_full" in self.config.emulation.faults:
-            opener = enospc_opener(256 * 1024)  # the disk fills after 256 kB
+            opener = enospc_opener(64 * 1024)  # the disk fills after 64 kB
         self.recorder = Recorder(
             RecordingSettings(
                 state_directory(self.config) / "recordings",

@@ -22,6 +22,7 @@ class Notifier:
     def __init__(self, address: str | None = None) -> None:
         self.address = address if address is not None else os.environ.get("NOTIFY_SOCKET", "")
         self.sent: list[str] = []
+        self.dropped = 0
 
     @property
     def enabled(self) -> bool:
@@ -34,9 +35,15 @@ class Notifier:
         target = "\0" + self.address[1:] if self.address.startswith("@") else self.address
         payload = "\n".join(assignments).encode("utf-8")
         try:
-            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
+            # Non-blocking: a notify socket nobody reads (its queue holds ~10 datagrams) must
+            # drop a status line, never stall the daemon's loop.
+            kind = socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+            with socket.socket(socket.AF_UNIX, kind) as sock:
                 sock.connect(target)
-                sock.sendall(payload)
+                sock.send(payload)
+        except BlockingIOError:
+            self.dropped += 1  # the manager is not reading; it will see the next one
+            return False
         except OSError as exc:
             log.warning("notify failed socket=%s error=%s", self.address, exc.strerror)
             return False

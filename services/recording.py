@@ -349,7 +349,7 @@ def read_recording(path: Path) -> Readback:
     with path.open("rb") as stream:
         reader = NonSeekingReader(stream, validate_crcs=True)
         try:
-            for _schema, channel, message in reader.iter_messages():
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
                 messages.append(Recorded(channel.topic, message.log_time, json.loads(message.data)))
         except (McapError, EOFError, ValueError, json.JSONDecodeError) as exc:
             truncated = True
