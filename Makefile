@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.robotd-installed
 
-.PHONY: run test lint check bench clean
+.PHONY: run test soak lint check bench install clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "robotd needs Python >= 3.11, found " + sys.version.split()[0])'
@@ -23,6 +23,10 @@ run: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
 
+# The full-length runs behind the short forms in `make test` (seed 000's hour in the room).
+soak: $(STAMP)
+	$(BIN)/python -m pytest -m soak
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -34,6 +38,13 @@ check: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/pipeline.py
 	$(BIN)/python bench/filters.py
+	$(BIN)/python bench/map_real.py
+	$(BIN)/python bench/drift.py
+
+# On the Raspberry Pi, as root: user, /opt/robotd venv, /etc/robotd/robotd.toml (kept if it
+# exists), the systemd unit, enabled. See systemd/install.sh.
+install:
+	PYTHON=$(PYTHON) sh systemd/install.sh
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info

@@ -1,0 +1,1 @@
+"""Benchmarks: each script prints a readable table and a JSON line."""

@@ -81,7 +81,7 @@ def run_log(path: Path, *, odometry: bool, field: str, out: Path | None) -> dict
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="write each log's map files under this directory")
-    parser.add_argument("--field", default="occupancy", choices=("occupancy", "endpoints"))
+    parser.add_argument("--field", default="endpoints", choices=("endpoints", "occupancy"))
     args = parser.parse_args(argv)
     runs = [
         run_log(DATA / "breezyslam_exp2.dat", odometry=False, field=args.field, out=args.out),

@@ -27,7 +27,7 @@ def map_log(
     *,
     odometry: bool = True,
     resolution_m: float = 0.04,
-    field: str = "occupancy",
+    field: str = "endpoints",
     progress: TextIO | None = None,
 ) -> dict[str, Any]:
     """Map ``log`` into ``out_dir``; returns a summary (scans, time per scan, final pose)."""

@@ -31,8 +31,7 @@ from services.export import write_session
 from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import world_point
-from services.mapping.files import write_map
-from services.mapping.grid import GridSettings, OccupancyGrid
+from services.mapping.files import ring_grid, write_map
 from services.messages import SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.recording import read_recording
@@ -152,15 +151,7 @@ def _point(m: dict[str, Any], history: PoseHistory, range_filter: Any, head: Any
 
 def ring_map(out_dir: Path, points: list[SweepPoint]) -> list[Path]:
     """The occupancy map (PGM + YAML + PNG) of the points on the horizontal ring (tilt 0)."""
-    ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
-    grid = OccupancyGrid(GridSettings())
-    trajectory = []
-    for station in sorted({p.station for p in ring}):
-        mine = [p for p in ring if p.station == station]
-        sx, sy = mine[0].pose_x_m, mine[0].pose_y_m
-        hits = np.array([[p.x_m, p.y_m] for p in mine])
-        grid.update((sx, sy), hits, np.hypot(hits[:, 0] - sx, hits[:, 1] - sy))
-        trajectory.append((mine[0].stamp_ns / 1e9, sx, sy, mine[0].pose_yaw_rad))
+    grid, trajectory = ring_grid(points)
     return write_map(out_dir, grid, trajectory)
 
 

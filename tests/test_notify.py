@@ -197,3 +197,23 @@ def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: P
     # The bus wedges 3 s in; 2 watchdog periods (1 s) later the pings stop for good.
     assert pings[-1] < 8.0, pings
     assert process.returncode == 0
+
+
+def test_install_script_puts_every_file_in_place_and_keeps_an_edited_config(
+    tmp_path: Path,
+) -> None:
+    env = dict(os.environ, DESTDIR=str(tmp_path), SKIP_USER="1", SKIP_VENV="1", SKIP_SYSTEMCTL="1")
+    script = ROOT / "systemd" / "install.sh"
+    subprocess.run(["/bin/sh", str(script)], env=env, check=True, capture_output=True)
+    config = tmp_path / "etc" / "robotd" / "robotd.toml"
+    unit = tmp_path / "etc" / "systemd" / "system" / "robotd.service"
+    assert config.read_bytes() == (ROOT / "systemd" / "robotd.toml").read_bytes()
+    assert unit.read_bytes() == (ROOT / "systemd" / "robotd.service").read_bytes()
+    assert "ExecStart=/opt/robotd/venv/bin/robotd" in unit.read_text()
+    config.write_text("# edited by the operator\n")
+    done = subprocess.run(
+        ["/bin/sh", str(script)], env=env, check=True, capture_output=True, text=True
+    )
+    assert config.read_text() == "# edited by the operator\n"  # never overwritten
+    assert "keeping the existing" in done.stdout
+    assert (tmp_path / "etc" / "robotd" / "robotd.toml.example").exists()

@@ -133,7 +133,16 @@ def _start(tmp_path: Path, extra: str) -> subprocess.Popen[str]:
     config = tmp_path / "robotd.toml"
     config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + SWEEP + extra)
     return subprocess.Popen(
-        [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--out", str(tmp_path / "out")],
+        [
+            sys.executable,
+            "-m",
+            "robot.cli",
+            "--config",
+            str(config),
+            "run",
+            "--out",
+            str(tmp_path / "out"),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

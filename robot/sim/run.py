@@ -32,8 +32,7 @@ from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot
 from robot.sim.scenarios import Scenario, scenario
 from services.export import atomic_write
-from services.mapping.files import wall_agreement, write_map
-from services.mapping.grid import GridSettings, OccupancyGrid
+from services.mapping.files import ring_grid, wall_agreement, write_map
 from services.messages import SweepPoint
 
 log = logging.getLogger("robotd.sim")
@@ -225,14 +224,7 @@ def ring_map(chosen: Scenario, points: Sequence[SweepPoint], out: Path) -> dict[
     walls (the share of occupied cells within 1.5 cells of a true surface, and their RMS)."""
     x0, y0 = chosen.stations[0]
     ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
-    grid = OccupancyGrid(GridSettings())
-    trajectory: list[tuple[float, float, float, float]] = []
-    for station in sorted({p.station for p in ring}):
-        mine = [p for p in ring if p.station == station]
-        sx, sy = mine[0].pose_x_m + x0, mine[0].pose_y_m + y0
-        hits = np.array([[p.x_m + x0, p.y_m + y0] for p in mine])
-        grid.update((sx, sy), hits, np.hypot(hits[:, 0] - sx, hits[:, 1] - sy))
-        trajectory.append((mine[0].stamp_ns / 1e9, sx, sy, mine[0].pose_yaw_rad))
+    grid, trajectory = ring_grid(points, (x0, y0))
     write_map(out, grid, trajectory)
     height = float(np.mean([p.z_m for p in ring])) if ring else 0.0
 

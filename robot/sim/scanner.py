@@ -66,10 +66,9 @@ class SimScanner:
         ranges = self.world.cast(o, d, t, walls=False)
         if len(self._walls):
             ranges = np.minimum(ranges, self._cast_walls(x, y, d[:, :2]))
-        sigma = np.maximum(self.noise_floor_m, self.noise_fraction * ranges)
-        noisy = ranges + self._rng.normal(0.0, 1.0, len(ranges)) * np.where(
-            np.isfinite(ranges), sigma, 0.0
-        )
+        finite = np.isfinite(ranges)
+        sigma = np.maximum(self.noise_floor_m, self.noise_fraction * np.where(finite, ranges, 0.0))
+        noisy = ranges + self._rng.normal(0.0, 1.0, len(ranges)) * np.where(finite, sigma, 0.0)
         mm = np.where(
             np.isfinite(noisy) & (noisy * 1000 >= URG_MIN_MM) & (noisy * 1000 <= URG_MAX_MM),
             np.round(noisy * 1000.0),

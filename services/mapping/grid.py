@@ -238,10 +238,10 @@ class OccupancyGrid:
         if not len(cells):
             return
         # The window: every cell a beam can touch, plus one ring.
-        c0 = max(0, int(min(cells[:, 0].min(), sensor_cell[0])) - 1)
-        r0 = max(0, int(min(cells[:, 1].min(), sensor_cell[1])) - 1)
-        c1 = min(cols, int(max(cells[:, 0].max(), sensor_cell[0])) + 2)
-        r1 = min(rows, int(max(cells[:, 1].max(), sensor_cell[1])) + 2)
+        c0 = max(0, int(min(cells[:, 0].min(), sensor_cell[0])) - 2)
+        r0 = max(0, int(min(cells[:, 1].min(), sensor_cell[1])) - 2)
+        c1 = min(cols, int(max(cells[:, 0].max(), sensor_cell[0])) + 3)
+        r1 = min(rows, int(max(cells[:, 1].max(), sensor_cell[1])) + 3)
         mask = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
         # Free space: each beam from the sensor to free_stop_m short of its end (or
         # free_max_m), drawn as one cv2.polylines call in 1/16-cell fixed point.

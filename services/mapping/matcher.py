@@ -35,7 +35,7 @@ _DIAG = np.diag_indices(3)
 class MatchSettings:
     """Iterations per pyramid level (coarsest first) and the convergence limits."""
 
-    iterations: tuple[int, ...] = (3, 3, 5)
+    iterations: tuple[int, ...] = (2, 3, 6)
     #: Stop a level when a step moves less than this (metres) and this (radians).
     tolerance_m: float = 1e-4
     tolerance_rad: float = 2e-5
@@ -45,8 +45,8 @@ class MatchSettings:
     prior_weight_xy: float = 0.0
     prior_weight_theta: float = 0.0
     #: Heading search on the coarsest level before Gauss-Newton: +- this many degrees.
-    search_deg: float = 0.0
-    search_step_deg: float = 1.0
+    search_deg: float = 10.0
+    search_step_deg: float = 2.0
 
 
 @dataclass(frozen=True)
