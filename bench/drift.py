@@ -58,7 +58,9 @@ VARIANTS: dict[str, GridSettings] = {
 #: Static-sensor regularisation toward the prediction (Cartographer's translation and
 #: rotation weights, 10 and 40, squared), and ten seconds of start-up scans at the origin
 #: (the map frame is their average: 12 scans left it 0.1 deg off, 120 scans 0.01 deg).
-MATCH = MatchSettings(prior_weight_xy=100.0, prior_weight_theta=1600.0)
+#: Two final bicubic iterations: bilinear interpolation's corners let a static pose creep
+#: (5.4 mm after 6,000 scans, 3.2 mm with them; services/mapping/matcher.py).
+MATCH = MatchSettings(prior_weight_xy=100.0, prior_weight_theta=1600.0, bicubic_iterations=2)
 SETTLE_SCANS = 120
 
 

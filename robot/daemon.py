@@ -32,6 +32,8 @@ from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
 from services.gps_service import GpsService
+from services.mapping.files import occupancy_percent, write_map
+from services.mapping.mapper import StationMapper
 from services.messages import SweepPoint
 from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
@@ -166,6 +168,8 @@ class Daemon:
         self._index: dict[tuple[int, int], int] = {}
         self._last_flush_ns = 0
         self.recorder: Recorder | NullRecorder = NullRecorder()
+        #: The 2D map of the sweep's horizontal ring, matched station by station.
+        self.station_map = StationMapper()
 
     def _start_recording(self, loop: asyncio.AbstractEventLoop) -> None:
         """Open the recording and hand it to every service that reads a device."""
@@ -257,6 +261,9 @@ class Daemon:
             [(x, y) for x, y, _, _ in self.result.station_poses],
             COLOUR_RANGE_M,
         )
+        mapper = self.station_map.mapper
+        if mapper is not None:
+            written += [f.name for f in write_map(self.out_dir, mapper.grid, mapper.trajectory)]
         self.result.outputs = written
         good = sum(p.ok for p in self.result.points)
         log.info(
@@ -296,11 +303,12 @@ class Daemon:
         """One line for ``systemctl status``."""
         s = self.status()
         rate = s["points"] / max(1e-9, time.monotonic() - self._started_wall)
+        health = "DEGRADED: " if s["health"] != "ok" else ""
         return (
-            f"station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
+            f"{health}station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
             f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
             f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']}, "
-            f"recording {s['recording']}"
+            f"recording {s['recording']}, viewers {s['viewers']}"
         )
 
     def making_progress(self, period_s: float) -> bool:
@@ -342,6 +350,7 @@ class Daemon:
             "gps_fix": self.gps.has_fix,
             "i2c_errors": sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0,
             "blocked": self.guard.blocked.side if self.guard.blocked else "",
+            "viewers": self.stream.viewers.count if self.stream is not None else 0,
             "recording": (
                 "off" if not self.config.recording.enabled else (self.recorder.error or "ok")
             ),
@@ -349,6 +358,25 @@ class Daemon:
                 "degraded" if self.sweeper.stats.health != "ok" or self.recorder.error else "ok"
             ),
         }
+
+    def _map_station(
+        self, points: list[SweepPoint], pose: tuple[float, float, float], stamp_ns: int
+    ) -> None:
+        corrected = self.station_map.add_station(points, pose, stamp_ns / 1e9)
+        grid = self.station_map.grid
+        if corrected is None or grid is None:
+            return
+        log.info(
+            "map station=%d ring matched dx_m=%.3f dy_m=%.3f dyaw_deg=%.2f",
+            len(self.station_map.corrected),
+            corrected[0] - pose[0],
+            corrected[1] - pose[1],
+            math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
+        )
+        if self.stream is not None:
+            self.stream.publish_map(
+                occupancy_percent(grid), grid.origin, grid.resolution, corrected, stamp_ns
+            )
 
     async def _mission(self) -> None:
         cfg = self.config.sweep
@@ -407,6 +435,7 @@ class Daemon:
             )
             points = await self.sweeper.sweep(self.pattern, station)
             self._flush_batch()
+            self._map_station(points, (here.x_m, here.y_m, here.yaw_rad), here.stamp_ns)
             log.info(
                 "sweep done station=%d points=%d failed=%d",
                 station,

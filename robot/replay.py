@@ -11,8 +11,8 @@ The outputs go through the same writer as the live daemon's, so with the recorde
 configuration the cloud is the live one bit for bit; a truncated recording (power cut)
 replays up to its last flush.
 
-``robotd export`` is replay writing the cloud (PLY, PCD) and the horizontal ring's occupancy
-map (PGM + YAML).
+``robotd export`` writes the cloud (PLY, PCD) and the horizontal ring's occupancy map
+(PGM + YAML) from a recording (by replaying it) or from a session directory.
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ from services.export import write_session
 from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import world_point
-from services.mapping.files import ring_grid, write_map
+from services.mapping.files import write_map
+from services.mapping.mapper import StationMapper
 from services.messages import SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.recording import read_recording
@@ -73,6 +74,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     points: list[SweepPoint] = []
     index: dict[tuple[int, int], int] = {}
     stations: list[tuple[float, float]] = []
+    station_poses: list[tuple[float, float, float, int]] = []
     anchor: GeoAnchor | None = None
     samples = 0
     for item in messages[1:]:
@@ -108,12 +110,21 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                 points.append(emitted)
         elif topic == "/mission/station":
             stations.append((float(m["x_m"]), float(m["y_m"])))
+            station_poses.append(
+                (float(m["x_m"]), float(m["y_m"]), float(m["yaw_rad"]), int(m["stamp_ns"]))
+            )
         elif topic == "/gps/anchor":
             anchor = GeoAnchor(m["latitude_deg"], m["longitude_deg"], m["altitude_m"])
     path_rows = [(p.stamp_ns / 1e9, p.x_m, p.y_m, p.yaw_rad) for p in history.all()[::5]]
     out_dir.mkdir(parents=True, exist_ok=True)
     written = write_session(out_dir, points, path_rows, anchor, stations, COLOUR_RANGE_M)
-    written += [p.name for p in ring_map(out_dir, points)]
+    station_map = StationMapper()
+    for number, (x, y, yaw, stamp_ns) in enumerate(station_poses, 1):
+        station_points = sorted((p for p in points if p.station == number), key=lambda p: p.step)
+        station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
+    if station_map.mapper is not None:
+        mapper = station_map.mapper
+        written += [f.name for f in write_map(out_dir, mapper.grid, mapper.trajectory)]
     if readback.truncated:
         log.warning("recording ends early (%s): replayed up to its last record", readback.error)
     return {
@@ -147,12 +158,6 @@ def _point(m: dict[str, Any], history: PoseHistory, range_filter: Any, head: Any
         float(world[0]), float(world[1]), float(world[2]),
         pose.x_m, pose.y_m, pose.yaw_rad, first_ns, last_ns, attempt=attempt,
     )  # fmt: skip
-
-
-def ring_map(out_dir: Path, points: list[SweepPoint]) -> list[Path]:
-    """The occupancy map (PGM + YAML + PNG) of the points on the horizontal ring (tilt 0)."""
-    grid, trajectory = ring_grid(points)
-    return write_map(out_dir, grid, trajectory)
 
 
 def export(source: Path, out_dir: Path) -> dict[str, Any]:

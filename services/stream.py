@@ -36,6 +36,7 @@ import numpy as np
 from foxglove.channels import (
     CompressedImageChannel,
     FrameTransformsChannel,
+    GridChannel,
     LocationFixChannel,
     LogChannel,
     PointCloudChannel,
@@ -45,6 +46,7 @@ from foxglove.messages import (
     CompressedImage,
     FrameTransform,
     FrameTransforms,
+    Grid,
     LocationFix,
     Log,
     LogLevel,
@@ -55,8 +57,10 @@ from foxglove.messages import (
     PoseInFrame,
     Quaternion,
     Timestamp,
+    Vector2,
     Vector3,
 )
+from foxglove.websocket import Client, ServerListener
 
 from drivers.gps import GpsFix
 from services.messages import SweepPoint
@@ -77,6 +81,10 @@ def _stamp(ns: int) -> Timestamp:
 def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of a rotation by ``yaw`` radians about z."""
     return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
+
+
+def _planar_pose(x_m: float, y_m: float, yaw_rad: float) -> Pose:
+    return Pose(position=Vector3(x=x_m, y=y_m, z=0.0), orientation=_yaw_quaternion(yaw_rad))
 
 
 def _yaw_quaternion(yaw: float) -> Quaternion:
@@ -108,6 +116,27 @@ def point_cloud(points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> Po
     )
 
 
+class _Viewers(ServerListener):
+    """Counts the viewers subscribed to at least one channel (for the status line)."""
+
+    def __init__(self) -> None:
+        self.subscriptions: dict[int, int] = {}
+
+    def on_subscribe(self, client: Client, channel: Any) -> None:
+        self.subscriptions[client.id] = self.subscriptions.get(client.id, 0) + 1
+
+    def on_unsubscribe(self, client: Client, channel: Any) -> None:
+        left = self.subscriptions.get(client.id, 0) - 1
+        if left > 0:
+            self.subscriptions[client.id] = left
+        else:
+            self.subscriptions.pop(client.id, None)
+
+    @property
+    def count(self) -> int:
+        return len(self.subscriptions)
+
+
 class LiveStream:
     """The server and its channels. ``port`` is the bound port (0 in tests picks a free one)."""
 
@@ -130,7 +159,10 @@ class LiveStream:
                 port,
             )
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        self.viewers = _Viewers()
+        self.server = foxglove.start_server(
+            name=name, host=host, port=port, context=self.context, server_listener=self.viewers
+        )
         self.host = host
         self.port = self.server.port
         ctx = self.context
@@ -140,6 +172,8 @@ class LiveStream:
         self.gps = LocationFixChannel("/robotd/gps", context=ctx)
         self.camera = CompressedImageChannel("/robotd/camera", context=ctx)
         self.logs = LogChannel("/robotd/log", context=ctx)
+        self.map = GridChannel("/robotd/map", context=ctx)
+        self.map_pose = PoseInFrameChannel("/robotd/map_pose", context=ctx)
         self.status = foxglove.Channel("/robotd/status", context=ctx)
         self.handler = _LogForwarder(self)
         logging.getLogger().addHandler(self.handler)
@@ -170,6 +204,42 @@ class LiveStream:
             rotation=orientation,
         )
         self.tf.log(FrameTransforms(transforms=[transform]), log_time=pose.stamp_ns)
+
+    def publish_map(
+        self,
+        occupancy: Any,
+        origin: tuple[float, float],
+        resolution_m: float,
+        pose: tuple[float, float, float],
+        stamp_ns: int,
+    ) -> None:
+        """The occupancy map as foxglove.Grid (uint8 0-100, 255 unknown; row 0 south) and the
+        scan-matched pose on ``/robotd/map_pose``."""
+        cells = np.ascontiguousarray(occupancy, dtype=np.uint8)
+        cols = cells.shape[1]
+        stamp = _stamp(stamp_ns)
+        self.map.log(
+            Grid(
+                timestamp=stamp,
+                frame_id="world",
+                pose=_planar_pose(origin[0], origin[1], 0.0),
+                column_count=cols,
+                cell_size=Vector2(x=resolution_m, y=resolution_m),
+                row_stride=cols,
+                cell_stride=1,
+                fields=[
+                    PackedElementField(
+                        name="occupancy", offset=0, type=PackedElementFieldNumericType.Uint8
+                    )
+                ],
+                data=cells.tobytes(),
+            ),
+            log_time=stamp_ns,
+        )
+        self.map_pose.log(
+            PoseInFrame(timestamp=stamp, frame_id="world", pose=_planar_pose(*pose)),
+            log_time=stamp_ns,
+        )
 
     def publish_fix(self, fix: GpsFix, stamp_ns: int) -> None:
         self.gps.log(

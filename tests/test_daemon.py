@@ -105,6 +105,7 @@ def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> Non
             # Simulated time would race ahead of the viewer: wait in real time.
             await asyncio.to_thread(subscribed.wait, 20)
             await asyncio.to_thread(time.sleep, 0.3)  # the server applies the subscription
+            result["viewers"] = daemon.status()["viewers"]
             await original()
 
         daemon._mission = mission  # type: ignore[method-assign]
@@ -134,6 +135,7 @@ def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> Non
     }
     assert len(received) == len(cloud) == result["summary"]["points"]
     assert set(received) == written
+    assert result["viewers"] == 1  # the status line counts the subscribed viewer
 
 
 def test_stream_refuses_a_non_loopback_bind_unless_configured(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from robot.config import load_config
-from robot.replay import replay
+from robot.replay import export, replay
 from robot.sim.run import run_sim
 from services.recording import (
     SCHEMAS,
@@ -123,6 +123,14 @@ def test_replay_of_a_sim_run_gives_the_same_cloud_bit_for_bit(tmp_path: Path) ->
     assert replayed["points"] == summary["points"]
     for name in ("cloud.ply", "cloud.pcd", "path.csv"):
         assert (tmp_path / "replayed" / name).read_bytes() == (out / name).read_bytes(), name
+    exported = export(recordings[0], tmp_path / "exported")  # a recording ...
+    assert {"cloud.ply", "cloud.pcd", "map.pgm", "map.yaml"} <= set(exported["outputs"])
+    from_session = export(out, tmp_path / "from-session")  # ... or a session directory
+    assert from_session["points"] == summary["points"]
+    assert (tmp_path / "from-session" / "cloud.pcd").read_bytes() == (
+        out / "cloud.pcd"
+    ).read_bytes()
+    assert (tmp_path / "from-session" / "map.pgm").read_bytes() == (out / "map.pgm").read_bytes()
     counts = {m.topic for m in read_recording(recordings[0]).messages}
     for topic in ("/raw/lidar", "/raw/servo", "/raw/wheels", "/raw/compass", "/raw/motion"):
         assert topic in counts, topic
@@ -230,7 +238,7 @@ def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> 
         server.close()
     assert process.returncode == 0, process.stderr[-2000:]
     assert "recording stopped: disk full" in process.stderr
-    assert any("recording disk full" in s for s in statuses), statuses[-3:]
+    assert any("DEGRADED" in s and "recording disk full" in s for s in statuses), statuses[-3:]
     cloud = (tmp_path / "out" / "cloud.ply").read_bytes()
     assert b"element vertex" in cloud
     vertices = int(re.search(rb"element vertex (\d+)", cloud).group(1))  # type: ignore[union-attr]

@@ -18,7 +18,6 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +31,7 @@ from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot
 from robot.sim.scenarios import Scenario, scenario
 from services.export import atomic_write
-from services.mapping.files import ring_grid, wall_agreement, write_map
-from services.messages import SweepPoint
+from services.mapping.files import wall_agreement
 
 log = logging.getLogger("robotd.sim")
 
@@ -169,10 +167,7 @@ def run_sim(
     summary = summarise(
         chosen, sim, daemon, result, seed=seed, short=short, wall_s=time.monotonic() - wall_start
     )
-    summary["occupancy_map"] = ring_map(chosen, result.points, out)
-    summary["outputs"] = sorted(
-        [*summary["outputs"], "map.pgm", "map.yaml", "map.png", "trajectory.csv"]
-    )
+    summary["occupancy_map"] = map_agreement(chosen, daemon)
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     log.info(
         "sim done scenario=%s points=%d wall_s=%.1f out=%s",
@@ -218,25 +213,25 @@ def _moving_in_view_intervals(
     return intervals
 
 
-def ring_map(chosen: Scenario, points: Sequence[SweepPoint], out: Path) -> dict[str, Any]:
-    """The 2D occupancy map of the sweep's horizontal ring (tilt 0) from every station,
-    written as map.pgm/map.yaml/map.png/trajectory.csv, and its agreement with the true
-    walls (the share of occupied cells within 1.5 cells of a true surface, and their RMS)."""
+def map_agreement(chosen: Scenario, daemon: Daemon) -> dict[str, Any]:
+    """How the daemon's 2D map (its sweep's horizontal ring, matched station by station)
+    agrees with the true walls: the share of occupied cells within 1.5 cells of a true
+    surface, and their RMS distance."""
+    grid = daemon.station_map.grid
+    if grid is None:
+        return {"occupied_cells": 0}
     x0, y0 = chosen.stations[0]
-    ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
-    grid, trajectory = ring_grid(points, (x0, y0))
-    write_map(out, grid, trajectory)
-    height = float(np.mean([p.z_m for p in ring])) if ring else 0.0
+    height = daemon.config.head.pan_axis_z_m + daemon.config.head.tilt_axis_up_m
 
     def distance(cells: Any) -> Any:
-        xy = np.asarray(cells, dtype=np.float64)
+        xy = np.asarray(cells, dtype=np.float64) + np.array([x0, y0])
         return chosen.world.distance_to_surfaces(np.c_[xy, np.full(len(xy), height)])
 
     agreement = wall_agreement(grid, distance)
+    corrected = daemon.station_map.corrected
     return {
-        "ring_points": len(ring),
         "resolution_m": grid.resolution,
-        "height_m": round(height, 3),
+        "stations_matched": len(corrected),
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in agreement.items()},
     }
 

@@ -38,6 +38,14 @@ def trinary(grid: OccupancyGrid) -> Array:
     return image
 
 
+def occupancy_percent(grid: OccupancyGrid) -> Array:
+    """Occupancy in percent per cell (uint8 0-100, 255 unknown), rows bottom-up: the
+    values a ROS OccupancyGrid or a foxglove.Grid in "map" colour mode expects."""
+    percent = np.round(grid.probability() * 100.0).astype(np.uint8)
+    percent[~grid.known()] = 255
+    return percent
+
+
 def pgm_bytes(grid: OccupancyGrid) -> bytes:
     rows, cols = grid.shape
     header = f"P5\n# CREATOR: robotd {grid.resolution:.3f} m/pix\n{cols} {rows}\n255\n".encode()
@@ -129,23 +137,3 @@ def wall_agreement(
         "tolerance_m": tol,
         "rms_m": float(np.sqrt(np.mean(d * d))),
     }
-
-
-def ring_grid(
-    points: Sequence[Any], offset: tuple[float, float] = (0.0, 0.0)
-) -> tuple[OccupancyGrid, list[tuple[float, float, float, float]]]:
-    """The 2D occupancy grid of a 3D sweep's horizontal ring (tilt 0) from every station.
-
-    ``points`` are SweepPoints; ``offset`` moves the daemon's local frame (origin at the
-    start) into another (the simulator's world). Returns the grid and the station poses.
-    """
-    ring = [p for p in points if p.ok and abs(p.tilt_deg) < 0.5]
-    grid = OccupancyGrid()
-    trajectory: list[tuple[float, float, float, float]] = []
-    for station in sorted({p.station for p in ring}):
-        mine = [p for p in ring if p.station == station]
-        sx, sy = mine[0].pose_x_m + offset[0], mine[0].pose_y_m + offset[1]
-        hits = np.array([[p.x_m + offset[0], p.y_m + offset[1]] for p in mine])
-        grid.update((sx, sy), hits, np.hypot(hits[:, 0] - sx, hits[:, 1] - sy))
-        trajectory.append((mine[0].stamp_ns / 1e9, sx, sy, mine[0].pose_yaw_rad))
-    return grid, trajectory

@@ -105,8 +105,14 @@ class Mapper:
 
     def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
         """Localise ``scan`` (given the odometry increment since the last scan), then map it."""
-        started = time.perf_counter()
         pts, ranges = self.points(scan)
+        return self.add_points(pts, ranges, odometry, scan.time_s)
+
+    def add_points(
+        self, pts: Array, ranges: Array, odometry: Pose | None = None, time_s: float = 0.0
+    ) -> Pose:
+        """:meth:`add` for a scan already turned into base-frame points (N, 2) and ranges."""
+        started = time.perf_counter()
         # Without odometry the guess is a constant-velocity prediction: the last scan's
         # matched motion again (zero for a sensor standing still).
         guess = compose(self.pose, self.velocity if odometry is None else odometry)
@@ -121,7 +127,7 @@ class Mapper:
             self.insert(pts, ranges)
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
-        self.trajectory.append((scan.time_s, *self.pose))
+        self.trajectory.append((time_s, *self.pose))
         return self.pose
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
@@ -134,3 +140,52 @@ class Mapper:
         ox, oy = self.sensor_offset
         sensor = (x + c * ox - s * oy, y + s * ox + c * oy)
         self.grid.update(sensor, world, ranges)
+
+
+#: A ring of 30-180 beams is a thin scan: no heading search (it finds false headings in a
+#: sparse ring; the compass-fused station pose is within a degree), and a pull toward the
+#: odometry + compass pose (weights per m^2 and rad^2, as Cartographer's 10 and 40 squared).
+STATION_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=100.0, prior_weight_theta=1600.0)
+
+
+class StationMapper:
+    """The 2D map of a pan/tilt LIDAR's horizontal ring (tilt 0), one scan per station.
+
+    The daemon hands it each station's sweep points (world frame, from odometry + compass);
+    the ring becomes a scan in the robot's frame, matched to the map with the odometry
+    between stations as its first guess. The matched pose is the map's correction of the
+    station pose. Replay runs the same class on the same points.
+    """
+
+    def __init__(self, grid: GridSettings | None = None, *, max_tilt_deg: float = 0.5) -> None:
+        self.mapper: Mapper | None = None
+        self.grid_settings = grid
+        self.max_tilt_deg = max_tilt_deg
+        self.last_station: Pose | None = None
+        self.corrected: list[Pose] = []
+
+    @property
+    def grid(self) -> OccupancyGrid | None:
+        return None if self.mapper is None else self.mapper.grid
+
+    def add_station(self, points: Any, pose: Pose, time_s: float = 0.0) -> Pose | None:
+        """Map the ring of one station's points taken at ``pose`` (x, y, yaw); the matched
+        pose, or None when the ring has fewer than 10 points."""
+        ring = [p for p in points if p.ok and abs(p.tilt_deg) <= self.max_tilt_deg]
+        if len(ring) < 10:
+            return None
+        x, y, yaw = pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        world = np.array([[p.x_m - x, p.y_m - y] for p in ring])
+        base = np.stack([c * world[:, 0] + s * world[:, 1], -s * world[:, 0] + c * world[:, 1]], -1)
+        ranges = np.hypot(base[:, 0], base[:, 1])
+        if self.mapper is None:
+            self.mapper = Mapper(self.grid_settings, STATION_MATCH, start=pose)
+            odometry = None
+        else:
+            assert self.last_station is not None
+            odometry = relative(self.last_station, pose)
+        self.last_station = pose
+        corrected = self.mapper.add_points(base, ranges, odometry, time_s)
+        self.corrected.append(corrected)
+        return corrected
