@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from services.mapping.grid import GridSettings  # noqa: E402
 from services.mapping.logs import detect, read_log  # noqa: E402
 from services.mapping.mapper import Mapper, relative  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = Path(os.environ.get("ROBOTD_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 
 def run_log(path: Path, *, odometry: bool, field: str, out: Path | None) -> dict[str, Any]:

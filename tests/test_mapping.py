@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,13 @@ from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel
 from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
 from services.mapping.mapper import Mapper, Scan, compose, relative
 
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+#: The project's shared recordings (../shared/data beside the checkout; ROBOTD_SHARED_DATA
+#: points elsewhere).
+DATA = Path(
+    os.environ.get(
+        "ROBOTD_SHARED_DATA", Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+    )
+)
 POSE = (1.6, 1.2, math.radians(15.0))
 
 

@@ -6,14 +6,16 @@ row 0 is the southern edge (the ROS map_server convention for ``origin``; the PG
 rows). The grid grows in whole blocks when a scan reaches past its edge, unless a fixed extent
 is configured, in which case what falls outside is dropped and counted.
 
-Two layers:
+Layers:
 
 * ``evidence``: clamped log-odds per cell, the sum of every scan's hits and misses (OctoMap's
   constants: hit 0.7 -> +0.85, miss 0.4 -> -0.41, clamp [-2, +3.5]). Each cell gets at most one
   update per scan and a hit overrides a miss, as Hector and Cartographer do.
 * ``inhibited``: Eq. 1 of seed 000, the 3 x 3 lateral-inhibition kernel (centre 1, the eight
-  neighbours -1/20) applied to ``evidence`` after every update. This is the map: the matcher
-  aligns scans to it, and it is what is published and saved.
+  neighbours -1/20) applied to ``evidence`` after every update. This is the occupancy map
+  that is published and saved.
+* ``hits``: the density of beam endpoints, and ``pyramid``, what the matcher aligns scans to
+  at full, half and quarter resolution (see "What the matcher aligns to" below).
 
 Why the kernel acts on log-odds and why its output is not fed back into ``evidence``
 (the "think through what Eq. 1 means" part). The kernel's gain on a uniform patch is
@@ -26,20 +28,26 @@ unexplored space into "probably free", and needs an ad-hoc re-normalisation; log
 not. Fed back recurrently (``evidence <- L * evidence`` every update, the paper's Fig. 3
 read literally), the 0.6 gain makes the grid a leaky integrator with a memory of
 1 / (1 - 0.6) = 2.5 updates: every cell out of view fades by 0.6 per scan, so the other room
-is forgotten within a second and the map no longer anchors the pose, which then random-walks
-(``bench/drift.py --inhibition recurrent`` measures it). Applying Eq. 1 to the accumulated
+is forgotten within a second and the map no longer anchors the pose (``inhibition =
+"recurrent"``; measured: a static lidar's pose was 46 cm off after 100 scans). Applying Eq. 1 to the accumulated
 evidence after every update keeps the sharpening and the long memory, and is exact when done
 only on the window a scan touched: the kernel is linear and local, so the filtered value can
 change only within one cell of a changed cell (tests prove window == whole grid).
 
-The free-space model. Seed 000's creep is the map's near wall face being worn away by the
-free updates of beams that stop a little short (range noise, vibrating walls, leaves): the
-peak of the wall band moves away from the sensor, the matcher follows it, and the next update
-wears it further. ``free_stop_m`` ends each beam's free update that far before the measured
-range, the textbook inverse sensor model (Thrun et al., Probabilistic Robotics, Table 9.2:
-cells within half the obstacle thickness of the range are not evidence of free space). Set to
-about twice the range noise, a vibrating wall is no longer evidence against itself;
-``bench/drift.py`` shows the creep with ``free_stop_m = 0`` and without it.
+What the matcher aligns to (``field``). Seed 000's creep, measured in ``bench/drift.py``:
+matching the inhibited occupancy map itself (``field = "occupancy"``) walks a static lidar
+away along its axis at 0.6 mm per scan in the room, 1.4 mm among the trees, with Eq. 1
+only 11-12 % slower than without. Free space carved to each noisy range wears the near face
+of every wall, the clamped log-odds saturate the wall into a band 2-3 cells wide, and Eq. 1
+on a saturated band enhances its edges, the near edge most, not its centre, so the matcher
+follows the drifting edge. ``field = "endpoints"`` (the default) matches to Eq. 1 applied to
+the density of beam endpoints instead: each endpoint split bilinearly over its four nearest
+cell centres (so the layer's centroid is exact), Eq. 1, the positive part divided by its
+local maximum within ``_NORMALISE`` cells. That profile stays peaked at the wall's mean
+position however long the wall is seen, and free space cannot erode it; the static hour
+then holds within 0.6 cm and 0.02 deg. ``free_stop_m`` ends each beam's free update that far
+before its range (the textbook inverse sensor model) for a cleaner published map; it does
+not stop the creep by itself.
 """
 
 from __future__ import annotations
