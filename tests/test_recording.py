@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from robot.config import load_config
-from robot.replay import export, replay
+from robot.replay import ReplayError, export, replay
 from robot.sim.run import run_sim
 from services.recording import (
     SCHEMAS,
@@ -286,3 +286,30 @@ def test_the_daemon_listens_on_the_stream_port_and_nothing_else(tmp_path: Path) 
     finally:
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=10)
+
+
+def test_recordings_rotate_by_age(tmp_path: Path) -> None:
+    rec = _recorder(tmp_path, flush_s=0.05, max_file_minutes=0.002)  # 120 ms
+    for i in range(6):
+        rec.record("/raw/wheels", i, {"left": i, "right": i})
+        time.sleep(0.07)
+    rec.close()
+    assert len(rec.files) >= 2
+    wheels = [
+        m.message["left"]
+        for f in rec.files
+        for m in read_recording(f).messages
+        if m.topic == "/raw/wheels"
+    ]
+    assert wheels == list(range(6))  # nothing lost across the rotation
+
+
+def test_replay_refuses_what_is_not_a_robotd_recording(tmp_path: Path) -> None:
+    from robot.cli import main
+
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an MCAP file\n" * 10)
+    with pytest.raises(ReplayError, match="not a robotd recording"):
+        replay(junk, tmp_path / "out")
+    assert main(["replay", str(junk), "--out", str(tmp_path / "out")]) == 2
+    assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
