@@ -55,12 +55,15 @@ VARIANTS: dict[str, GridSettings] = {
     "robotd": GridSettings(field="endpoints", inhibition="eq1"),
     "robotd-no-li": GridSettings(field="endpoints", inhibition="none"),
 }
-#: Static-sensor regularisation toward the prediction (Cartographer's translation and
-#: rotation weights, 10 and 40, squared), and ten seconds of start-up scans at the origin
-#: (the map frame is their average: 12 scans left it 0.1 deg off, 120 scans 0.01 deg).
-#: Two final bicubic iterations: bilinear interpolation's corners let a static pose creep
-#: (5.4 mm after 6,000 scans, 3.2 mm with them; services/mapping/matcher.py).
-MATCH = MatchSettings(prior_weight_xy=100.0, prior_weight_theta=1600.0, bicubic_iterations=2)
+#: A lidar standing still: each match is pulled toward the prediction (weights per m^2 and
+#: rad^2: 20 and 80 squared, Cartographer's 10 and 40 doubled), and the prediction's velocity
+#: is smoothed (gain 0.1), which halves one scan's heading jitter (64 -> 23 mdeg sd); ten
+#: seconds of start-up scans go in at the origin (the map frame is their average: 12 scans
+#: left it 0.1 deg off, 120 scans 0.01 deg); two final bicubic iterations, because
+#: bilinear interpolation's corners let a static pose creep (5.4 mm after 6,000 scans,
+#: 3.2 mm with them; services/mapping/matcher.py).
+MATCH = MatchSettings(prior_weight_xy=400.0, prior_weight_theta=6400.0, bicubic_iterations=2)
+VELOCITY_GAIN = 0.1
 SETTLE_SCANS = 120
 
 
@@ -101,7 +104,7 @@ def run(
     # the per-beam noise of 10 mm or 0.75 % of the range: "about the sensor's noise".
     vibration = 0.005 if name == "room" else 0.0
     scanner = SimScanner(scene.world, pose, height, wall_vibration_m=vibration, seed=seed)
-    mapper = Mapper(grid, MATCH, start=pose, settle_scans=SETTLE_SCANS)
+    mapper = Mapper(grid, MATCH, start=pose, settle_scans=SETTLE_SCANS, velocity_gain=VELOCITY_GAIN)
     angles = urg_angles()
     result = DriftRun(
         name, variant, scans, scans / SCANS_PER_S / 60.0, grid.inhibition, grid.free_stop_m

@@ -58,6 +58,8 @@ def run_checks(robot: Robot) -> list[Row]:
         rows.append(_guard(f"{side} ultrasonic", lambda s=side: _check_ultrasonic(robot, s)))  # type: ignore[misc]
     if config.gps.enabled:
         rows.append(_guard("gps", lambda: _check_gps(robot)))
+    if config.urg.enabled:
+        rows.append(_guard("urg-04lx", lambda: _check_urg(robot)))
     if config.camera.enabled:
         rows.append(_guard("camera", lambda: _check_camera(robot)))
     return rows
@@ -267,6 +269,27 @@ def _check_ultrasonic(robot: Robot, side: str) -> Row:
             )
         return Row(f"{side} ultrasonic", False, f"no reading ({reason})", hint)
     return Row(f"{side} ultrasonic", True, f"{good[-1].distance_m:.2f} m")
+
+
+def _check_urg(robot: Robot) -> Row:
+    urg = robot.urg
+    port = robot.config.urg.port if not robot.config.emulated else "emulated pty"
+    if urg is None:
+        return Row(
+            "urg-04lx",
+            False,
+            _text(robot.problems.get("urg")),
+            f"nothing answers SCIP 2.0 on {robot.config.urg.port}: USB cable, 5 V 500 mA, "
+            "the user in group dialout",
+        )
+    scan = urg.scan()
+    valid = len(scan.values_mm) - scan.error_codes
+    return Row(
+        "urg-04lx",
+        True,
+        f"{port}: {len(scan.values_mm)} beams, {valid} returns, "
+        f"nearest {min((v for v in scan.values_mm if v >= 20), default=0) / 1000:.2f} m",
+    )
 
 
 def _check_gps(robot: Robot) -> Row:

@@ -223,6 +223,23 @@ class GpsSection:
 
 
 @dataclass(frozen=True)
+class UrgSection:
+    """A Hokuyo URG-04LX 2D lidar (seed 000's sensor), mapped live with every scan."""
+
+    enabled: bool = False
+    port: str = "/dev/ttyACM0"
+    baud: int = _num(115200, 19200, 1_000_000, "baud")
+    #: Where the lidar sits on the robot: metres ahead of and left of the wheel axis centre.
+    x_m: float = _num(0.0, -1.0, 1.0, "m")
+    y_m: float = _num(0.0, -1.0, 1.0, "m")
+    #: Height of its scan plane above the floor (the simulator casts it there).
+    height_m: float = _num(0.3, 0.05, 2.0, "m")
+    #: Seconds between scans (the sensor turns at 10 scans/s).
+    period_s: float = _num(0.1, 0.05, 10.0, "s")
+    read_timeout_s: float = _num(0.5, 0.05, 5.0, "s")
+
+
+@dataclass(frozen=True)
 class CameraSection:
     enabled: bool = True
     #: V4L2 index ("0") or a device path (/dev/v4l/by-id/... survives re-plugging).
@@ -335,6 +352,7 @@ class Config:
     encoders: EncodersSection = field(default_factory=EncodersSection)
     ultrasonic: UltrasonicSection = field(default_factory=UltrasonicSection)
     gps: GpsSection = field(default_factory=GpsSection)
+    urg: UrgSection = field(default_factory=UrgSection)
     camera: CameraSection = field(default_factory=CameraSection)
     sweep: SweepSection = field(default_factory=SweepSection)
     motion: MotionSection = field(default_factory=MotionSection)

@@ -33,7 +33,7 @@ from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
 from services.gps_service import GpsService
 from services.mapping.files import occupancy_percent, write_map
-from services.mapping.mapper import StationMapper
+from services.mapping.mapper import ROBOT_MATCH, Mapper, Scan, StationMapper, relative
 from services.messages import SweepPoint
 from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
@@ -77,6 +77,10 @@ def head_geometry(config: Config) -> HeadGeometry:
     )
 
 
+#: Largest turn between two URG scans (0.1 s) that still goes into the map, degrees.
+URG_MAP_MAX_TURN_DEG = 1.5
+
+
 class Daemon:
     """Everything robotd runs, for one robot (real, emulated or simulated)."""
 
@@ -98,6 +102,7 @@ class Daemon:
         self.gpio = DeviceWorker("ultrasonic", inline=inline, timeout_s=2.0)
         self.serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
         self.camera_worker = DeviceWorker("camera", inline=inline, timeout_s=15.0)
+        self.urg_worker = DeviceWorker("urg", inline=inline, timeout_s=2.0)
         enc = config.encoders
         self.pose = PoseService(
             robot.left_encoder,
@@ -170,6 +175,12 @@ class Daemon:
         self.recorder: Recorder | NullRecorder = NullRecorder()
         #: The 2D map of the sweep's horizontal ring, matched station by station.
         self.station_map = StationMapper()
+        #: The 2D map of the URG-04LX, matched with every scan (when there is one).
+        self.urg_map: Mapper | None = None
+        self.urg_failures = 0
+        #: Set once the compass is calibrated (or needs no calibration): before that the
+        #: heading can be tens of degrees off, and scans put into the map would stay there.
+        self.heading_trusted = asyncio.Event()
 
     def _start_recording(self, loop: asyncio.AbstractEventLoop) -> None:
         """Open the recording and hand it to every service that reads a device."""
@@ -261,7 +272,7 @@ class Daemon:
             [(x, y) for x, y, _, _ in self.result.station_poses],
             COLOUR_RANGE_M,
         )
-        mapper = self.station_map.mapper
+        mapper = self.urg_map or self.station_map.mapper
         if mapper is not None:
             written += [f.name for f in write_map(self.out_dir, mapper.grid, mapper.trajectory)]
         self.result.outputs = written
@@ -316,7 +327,7 @@ class Daemon:
         now = time.monotonic()
         stuck = [
             w.name
-            for w in (self.i2c, self.serial, self.camera_worker)
+            for w in (self.i2c, self.serial, self.camera_worker, self.urg_worker)
             if w.stuck_for(now) > 2 * period_s
         ]
         if stuck:
@@ -378,6 +389,75 @@ class Daemon:
                 occupancy_percent(grid), grid.origin, grid.resolution, corrected, stamp_ns
             )
 
+    async def _urg_mapping(self) -> None:
+        """Every URG-04LX scan matched to its map (odometry + compass as the first guess),
+        recorded, and the map streamed once a second."""
+        urg = self.robot.urg
+        if urg is None:
+            return
+        u = self.config.urg
+        loop = asyncio.get_running_loop()
+        await self.heading_trusted.wait()
+        last_pose: tuple[float, float, float] | None = None
+        next_publish = 0.0
+        params = urg.parameters
+        while True:
+            try:
+                scan = await self.urg_worker.call(urg.scan)
+            except SensorError as exc:
+                self.urg_failures += 1
+                log.warning("urg scan failed error=%s", exc)
+                await asyncio.sleep(u.period_s)
+                continue
+            now = loop.time()
+            stamp_ns = int(now * 1e9)
+            here = self.pose.latest()
+            pose = (here.x_m, here.y_m, here.yaw_rad)
+            self.recorder.record(
+                "/raw/urg",
+                stamp_ns,
+                {
+                    "values_mm": scan.values_mm.tolist(),
+                    "timestamp_ms": scan.timestamp_ms,
+                    "steps": [params.amin, params.amax, params.ares, params.afrt],
+                    "odometry_pose": list(pose),
+                },
+            )
+            corrected = self._urg_add(
+                scan.ranges_m, scan.angles_rad, pose, last_pose, stamp_ns / 1e9
+            )
+            last_pose = pose
+            grid = self.urg_map.grid if self.urg_map is not None else None
+            if self.stream is not None and grid is not None and now >= next_publish:
+                self.stream.publish_map(
+                    occupancy_percent(grid), grid.origin, grid.resolution, corrected, int(now * 1e9)
+                )
+                next_publish = now + 1.0
+            await asyncio.sleep(u.period_s)
+
+    def _urg_add(
+        self,
+        ranges_m: Any,
+        angles_rad: Any,
+        pose: tuple[float, float, float],
+        last_pose: tuple[float, float, float] | None,
+        now_s: float,
+    ) -> tuple[float, float, float]:
+        if self.urg_map is None or last_pose is None:
+            self.urg_map = Mapper(
+                match=ROBOT_MATCH,
+                start=pose,
+                sensor_offset=(self.config.urg.x_m, self.config.urg.y_m),
+            )
+            odometry = None
+        else:
+            odometry = relative(last_pose, pose)
+        # While the robot turns fast a scan smears (the pose lags the body by up to one
+        # 20 ms pose update: 1.2 deg at 60 deg/s): match it, but keep it out of the map.
+        turning = odometry is not None and abs(odometry[2]) > math.radians(URG_MAP_MAX_TURN_DEG)
+        self.urg_map.update_map = not turning
+        return self.urg_map.add(Scan(ranges_m, angles_rad, now_s), odometry)
+
     async def _mission(self) -> None:
         cfg = self.config.sweep
         async with asyncio.timeout(30.0):
@@ -397,6 +477,7 @@ class Daemon:
                 log.error("compass calibration failed error=%s: headings uncorrected", exc)
             self.pose.reset_yaw()  # take the first calibrated reading as truth
             await self.pose.read_compass_once()
+        self.heading_trusted.set()
         for index, (x, y) in enumerate(cfg.stations):
             station = index + 1
             reached = True
@@ -475,6 +556,7 @@ class Daemon:
                     group.create_task(self.gate.run(), name="motion"),
                     group.create_task(self.guard.run(), name="obstacles"),
                     group.create_task(self.gps.run(), name="gps"),
+                    group.create_task(self._urg_mapping(), name="urg"),
                     group.create_task(self._publish(), name="publish"),
                 ]
                 tasks += [group.create_task(coro, name=name) for name, coro in (background or [])]
@@ -510,7 +592,7 @@ class Daemon:
             self.recorder.close()
             if self.stream is not None:
                 self.stream.close()
-            for worker in (self.i2c, self.gpio, self.serial, self.camera_worker):
+            for worker in (self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker):
                 worker.close()
         gate = self.gate.gate
         self.result.pauses = list(gate.pauses) if gate else []

@@ -65,6 +65,7 @@ class Robot:
     right_encoder: WheelEncoder | None = None
     ultrasonics: dict[str, Ultrasonic] = field(default_factory=dict)
     gps: GpsReceiver | None = None
+    urg: Any = None  # drivers.urg.Urg04lx when [urg] is enabled
     camera: Camera | None = None
     problems: dict[str, BaseException] = field(default_factory=dict)
     emulator: Any = None
@@ -95,6 +96,7 @@ def build_robot(
     robot = Robot(config, timing=timing)
     pin_factory: Any = None
     gps_port = config.gps.port
+    urg_port = config.urg.port
     camera_opener: Callable[[], FrameSource]
     if config.emulated:
         emulator = sim
@@ -111,6 +113,7 @@ def build_robot(
         robot.i2c = emulator.bus
         pin_factory = emulator.pin_factory
         gps_port = emulator.gps_port
+        urg_port = emulator.urg_port
         camera_opener = emulator.open_camera
     else:
         _attempt(robot, "i2c", lambda: _open_i2c(robot, config))
@@ -127,6 +130,8 @@ def build_robot(
             "gps",
             lambda: _open_gps(robot, gps_port, 0.0 if inline else config.gps.read_timeout_s),
         )
+    if config.urg.enabled:
+        _attempt(robot, "urg", lambda: _open_urg(robot, urg_port))
     if config.camera.enabled:
         cam = Camera(
             camera_opener, shape=(config.camera.height, config.camera.width), timing=timing
@@ -298,6 +303,23 @@ def _build_gpio_parts(robot: Robot, config: Config, pin_factory: Any) -> None:
     if robot.drive is not None:
         # Closers run in reverse: putting the drive's stop last here makes it run first.
         robot._closers.append(robot.drive.stop)
+
+
+def _open_urg(robot: Robot, port: str) -> None:
+    import serial
+
+    from drivers.urg import Urg04lx
+
+    config = robot.config.urg
+    handle = serial.Serial(port, config.baud, timeout=0.01, exclusive=True)
+    urg = Urg04lx(handle, timeout_s=config.read_timeout_s, timing=robot.timing)
+    try:
+        urg.open()
+    except BaseException:
+        handle.close()
+        raise
+    robot.urg = urg
+    robot._closers.append(urg.close)
 
 
 def _open_gps(robot: Robot, port: str, timeout_s: float) -> None:

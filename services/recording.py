@@ -14,6 +14,8 @@ Topics (``stamp_ns`` is the daemon's monotonic clock; ``seq`` orders everything)
 * ``/raw/servo``: every pan/tilt command; ``/raw/wheels``: encoder ticks at every pose update;
   ``/raw/compass``: every heading read (degrees) with its raw field (uT) when there is one;
 * ``/raw/nmea``: every chunk read from the GPS port, as received;
+* ``/raw/urg``: every URG-04LX scan (values in mm, under 20 = error code) with the
+  odometry + compass pose it was matched from;
 * ``/raw/motion``: motion-gate state changes; ``/raw/camera``: one JPEG frame every
   ``camera_every_s`` (foxglove.CompressedImage);
 * ``/sweep/step``: each step measured (samples, filtered range, pose used);
@@ -73,6 +75,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "/raw/wheels": {"title": "robotd.WheelTicks", **_OBJECT},
     "/raw/compass": {"title": "robotd.CompassRead", **_OBJECT},
     "/raw/nmea": {"title": "robotd.NmeaChunk", **_OBJECT},
+    "/raw/urg": {"title": "robotd.UrgScan", **_OBJECT},
     "/raw/motion": {"title": "robotd.MotionEvent", **_OBJECT},
     "/raw/camera": {
         "title": "foxglove.CompressedImage",

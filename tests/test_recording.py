@@ -313,3 +313,24 @@ def test_replay_refuses_what_is_not_a_robotd_recording(tmp_path: Path) -> None:
         replay(junk, tmp_path / "out")
     assert main(["replay", str(junk), "--out", str(tmp_path / "out")]) == 2
     assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_a_urg_on_the_robot_is_mapped_live_recorded_and_replayed(tmp_path: Path) -> None:
+    import dataclasses
+
+    base = load_config()
+    config = dataclasses.replace(base, urg=dataclasses.replace(base.urg, enabled=True))
+    out = tmp_path / "live"
+    summary = run_sim(config, "room", out_dir=out, short=True, stream=False)
+    live_map = summary["occupancy_map"]
+    assert live_map["source"] == "urg"
+    assert live_map["scans"] > 500  # 10 scans/s through SCIP 2.0 on a pty, while sweeping
+    assert live_map["final_pose_error_m"] < 0.05 and live_map["final_yaw_error_deg"] < 1.0
+    # Walls come out 1-3 cells thick from a moving robot, and the walking person leaves a
+    # trail: about half the occupied cells lie within 1.5 cells of a true wall (measured 52 %).
+    assert live_map["within_tolerance"] > 0.45 and live_map["rms_m"] < 0.15
+    (recording,) = sorted((out / "state" / "recordings").glob("*.mcap"))
+    assert any(m.topic == "/raw/urg" for m in read_recording(recording).messages)
+    replay(recording, tmp_path / "replayed")
+    for name in ("map.pgm", "map.yaml", "trajectory.csv", "cloud.ply"):
+        assert (tmp_path / "replayed" / name).read_bytes() == (out / name).read_bytes(), name

@@ -216,6 +216,17 @@ class SimRobot:
 
         self.gps_pty = NmeaPty(blocking=False)  # nobody may be reading: never block
         self.gps_port = self.gps_pty.port_name
+        self.urg: Any = None
+        self.urg_port = ""
+        if config.urg.enabled:
+            from drivers.emulated.urg import UrgEmulator
+            from robot.sim.scanner import SimScanner
+
+            self._urg_scanner = SimScanner(
+                self.world, (0.0, 0.0, 0.0), config.urg.height_m, seed=seed + 11
+            )
+            self.urg = UrgEmulator(self._urg_scan)
+            self.urg_port = self.urg.port_name
         self._gps_mode = (
             "silent" if "gps.silent" in faults else "garbage" if "gps.garbage" in faults else "ok"
         )
@@ -259,6 +270,20 @@ class SimRobot:
         world[:, 1] = self.pose.y_m + s * ends[:, 0] + c * ends[:, 1]
         world[:, 2] = ends[:, 2]
         return world[0], world[1] - world[0]
+
+    def _urg_scan(self) -> np.ndarray[Any, Any]:
+        """The URG-04LX's scan from where the body is now (called by the emulator's thread)."""
+        with self._lock:
+            now = self.timing.monotonic()
+            self._advance(now)
+            u = self.config.urg
+            c, s = math.cos(self.pose.yaw_rad), math.sin(self.pose.yaw_rad)
+            self._urg_scanner.pose = (
+                self.pose.x_m + c * u.x_m - s * u.y_m,
+                self.pose.y_m + s * u.x_m + c * u.y_m,
+                self.pose.yaw_rad,
+            )
+            return self._urg_scanner.scan_mm(now)
 
     def _lidar_range(self) -> float | None:
         with self._lock:
@@ -498,3 +523,5 @@ class SimRobot:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self.gps_pty.close()
+        if self.urg is not None:
+            self.urg.close()

@@ -167,7 +167,7 @@ def run_sim(
     summary = summarise(
         chosen, sim, daemon, result, seed=seed, short=short, wall_s=time.monotonic() - wall_start
     )
-    summary["occupancy_map"] = map_agreement(chosen, daemon)
+    summary["occupancy_map"] = map_agreement(chosen, sim, daemon)
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     log.info(
         "sim done scenario=%s points=%d wall_s=%.1f out=%s",
@@ -213,27 +213,44 @@ def _moving_in_view_intervals(
     return intervals
 
 
-def map_agreement(chosen: Scenario, daemon: Daemon) -> dict[str, Any]:
-    """How the daemon's 2D map (its sweep's horizontal ring, matched station by station)
-    agrees with the true walls: the share of occupied cells within 1.5 cells of a true
-    surface, and their RMS distance."""
-    grid = daemon.station_map.grid
+def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, Any]:
+    """How the daemon's 2D map agrees with the true walls: the share of occupied cells
+    within 1.5 cells of a true surface, and their RMS distance. The map is the URG-04LX's
+    when there is one, else the sweep's horizontal ring, matched station by station."""
+    urg = daemon.urg_map
+    grid = urg.grid if urg is not None else daemon.station_map.grid
     if grid is None:
         return {"occupied_cells": 0}
     x0, y0 = chosen.stations[0]
-    height = daemon.config.head.pan_axis_z_m + daemon.config.head.tilt_axis_up_m
+    config = daemon.config
+    height = (
+        config.urg.height_m
+        if urg is not None
+        else config.head.pan_axis_z_m + config.head.tilt_axis_up_m
+    )
 
     def distance(cells: Any) -> Any:
         xy = np.asarray(cells, dtype=np.float64) + np.array([x0, y0])
         return chosen.world.distance_to_surfaces(np.c_[xy, np.full(len(xy), height)])
 
     agreement = wall_agreement(grid, distance)
-    corrected = daemon.station_map.corrected
-    return {
+    summary: dict[str, Any] = {
+        "source": "urg" if urg is not None else "sweep ring",
         "resolution_m": grid.resolution,
-        "stations_matched": len(corrected),
         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in agreement.items()},
     }
+    if urg is not None:
+        x, y, yaw = urg.pose
+        true = sim.pose
+        summary["scans"] = urg.stats.scans
+        summary["final_pose_error_m"] = round(math.hypot(x + x0 - true.x_m, y + y0 - true.y_m), 4)
+        summary["final_yaw_error_deg"] = round(
+            abs(math.degrees(math.remainder(yaw - true.yaw_rad, 2 * math.pi))), 3
+        )
+        summary["ms_per_scan_median"] = round(float(np.median(urg.stats.seconds)) * 1e3, 3)
+    else:
+        summary["stations_matched"] = len(daemon.station_map.corrected)
+    return summary
 
 
 def summarise(

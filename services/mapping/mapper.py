@@ -80,6 +80,7 @@ class Mapper:
         sensor_offset: tuple[float, float] = (0.0, 0.0),
         update_map: bool = True,
         settle_scans: int = 1,
+        velocity_gain: float = 1.0,
     ) -> None:
         self.grid = OccupancyGrid(grid)
         self.matcher = ScanMatcher(match)
@@ -90,6 +91,8 @@ class Mapper:
         #: their average, not one noisy scan (a robot stands still while it starts up).
         self.settle_scans = max(1, settle_scans)
         self.velocity: Pose = (0.0, 0.0, 0.0)
+        #: Weight of the newest matched motion in the predicted velocity (1: no smoothing).
+        self.velocity_gain = velocity_gain
         self.trajectory: list[tuple[float, float, float, float]] = []
         self.stats = MapperStats()
 
@@ -119,7 +122,13 @@ class Mapper:
         if self.stats.scans >= self.settle_scans and len(pts) >= 3:
             result = self.matcher.match(self.grid, pts, guess, prior=guess)
             self.stats.last_match = result
-            self.velocity = relative(self.pose, result.pose)
+            moved = relative(self.pose, result.pose)
+            # The prediction's velocity is smoothed: raw, a static sensor's jitter would be
+            # predicted back doubled (the last error again, plus its difference).
+            b = self.velocity_gain
+            self.velocity = tuple(  # type: ignore[assignment]
+                (1.0 - b) * v + b * m for v, m in zip(self.velocity, moved, strict=True)
+            )
             self.pose = result.pose
         else:
             self.pose = guess
@@ -142,10 +151,11 @@ class Mapper:
         self.grid.update(sensor, world, ranges)
 
 
-#: A ring of 30-180 beams is a thin scan: no heading search (it finds false headings in a
-#: sparse ring; the compass-fused station pose is within a degree), and a pull toward the
-#: odometry + compass pose (weights per m^2 and rad^2, as Cartographer's 10 and 40 squared).
-STATION_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=100.0, prior_weight_theta=1600.0)
+#: Matching on the robot, where the odometry + compass pose is the first guess and within a
+#: degree: no heading search (in a sparse ring, or with a person walking through a scan, it
+#: finds false headings), and a pull toward that pose (weights per m^2 and rad^2,
+#: Cartographer's 10 and 40 squared).
+ROBOT_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=400.0, prior_weight_theta=6400.0)
 
 
 class StationMapper:
@@ -180,7 +190,7 @@ class StationMapper:
         base = np.stack([c * world[:, 0] + s * world[:, 1], -s * world[:, 0] + c * world[:, 1]], -1)
         ranges = np.hypot(base[:, 0], base[:, 1])
         if self.mapper is None:
-            self.mapper = Mapper(self.grid_settings, STATION_MATCH, start=pose)
+            self.mapper = Mapper(self.grid_settings, ROBOT_MATCH, start=pose)
             odometry = None
         else:
             assert self.last_station is not None
