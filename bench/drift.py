@@ -57,7 +57,7 @@ VARIANTS: dict[str, GridSettings] = {
 }
 #: A lidar standing still: each match is pulled toward the prediction (weights per m^2 and
 #: rad^2: 20 and 80 squared, Cartographer's 10 and 40 doubled), and the prediction's velocity
-#: is smoothed (gain 0.1), which halves one scan's heading jitter (64 -> 23 mdeg sd); ten
+#: is smoothed (gain 0.1): one scan's heading jitter drops from 64 to 23 mdeg sd; ten
 #: seconds of start-up scans go in at the origin (the map frame is their average: 12 scans
 #: left it 0.1 deg off, 120 scans 0.01 deg); two final bicubic iterations, because
 #: bilinear interpolation's corners let a static pose creep (5.4 mm after 6,000 scans,

@@ -36,9 +36,23 @@ def test_effective_config_round_trips_through_toml(tmp_path: Path) -> None:
     assert load_config(again) == config
 
 
-def test_example_robot_config_is_valid() -> None:
+def test_example_robot_config_is_valid_and_complete() -> None:
+    import dataclasses
+    import tomllib
+
     config = load_config(ROOT / "systemd" / "robotd.toml")
     assert config.robot.hardware == "pi"
+    text = (ROOT / "systemd" / "robotd.toml").read_text()
+    written = tomllib.loads(text)
+    for section in dataclasses.fields(config):  # every section and key is shown
+        assert section.name in written, section.name
+        values = getattr(config, section.name)
+        for key in (f.name for f in dataclasses.fields(values)):
+            # TOML has no null: a key that defaults to None is shown commented out.
+            shown = key in written[section.name] or (
+                getattr(values, key) is None and f"# {key} =" in text
+            )
+            assert shown, f"{section.name}.{key} missing from systemd/robotd.toml"
 
 
 @pytest.mark.parametrize(

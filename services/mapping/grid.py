@@ -37,7 +37,7 @@ change only within one cell of a changed cell (tests prove window == whole grid)
 What the matcher aligns to (``field``). Seed 000's creep, measured in ``bench/drift.py``:
 matching the inhibited occupancy map itself (``field = "occupancy"``) walks a static lidar
 away along its axis at 0.6 mm per scan in the room, 1.4 mm among the trees, with Eq. 1
-only 11-12 % slower than without. Free space carved to each noisy range wears the near face
+only 11-14 % slower than without. Free space carved to each noisy range wears the near face
 of every wall, the clamped log-odds saturate the wall into a band 2-3 cells wide, and Eq. 1
 on a saturated band enhances its edges, the near edge most, not its centre, so the matcher
 follows the drifting edge. ``field = "endpoints"`` (the default) matches to Eq. 1 applied to
@@ -45,7 +45,7 @@ the density of beam endpoints instead: each endpoint split bilinearly over its f
 cell centres (so the layer's centroid is exact), Eq. 1, the positive part divided by its
 local maximum within ``_NORMALISE`` cells. That profile stays peaked at the wall's mean
 position however long the wall is seen, and free space cannot erode it; the static hour
-then holds within 0.6 cm and 0.02 deg. ``free_stop_m`` ends each beam's free update that far
+then stays within 1.01 cm and 0.10 deg throughout (bench/drift.py). ``free_stop_m`` ends each beam's free update that far
 before its range (the textbook inverse sensor model) for a cleaner published map; it does
 not stop the creep by itself.
 """
