@@ -238,16 +238,9 @@ class SweepService:
         for _ in range(samples):
             try:
                 reading = await self.i2c.call(lidar.measure)
-            except SensorTimeout as exc:
-                problem = f"timeout: {exc}"
-                rec.record(
-                    "/raw/lidar",
-                    int(self._now() * 1e9),
-                    _sample(station, index, attempt, None, problem),
-                )
-                break
             except SensorError as exc:
-                problem = f"error: {exc}"
+                kind = "timeout" if isinstance(exc, SensorTimeout) else "error"
+                problem = f"{kind}: {exc}"
                 rec.record(
                     "/raw/lidar",
                     int(self._now() * 1e9),

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from robot.cli import main
 from robot.config import Config, ConfigError, load_config, to_toml
+from tests.helpers import robotd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,7 +116,7 @@ def test_robotd_process_prints_one_line_and_no_traceback(tmp_path: Path) -> None
     path = tmp_path / "robotd.toml"
     path.write_text("[i2c]\nbus = -1\n")
     done = subprocess.run(
-        [sys.executable, "-m", "robot.cli", "--config", str(path), "check"],
+        robotd(path, "check"),
         capture_output=True,
         text=True,
         timeout=60,

@@ -6,7 +6,6 @@ import asyncio
 import math
 import struct
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
 from services.export import read_ply
 from services.viewer import protobuf_decoder, view
+from tests.helpers import robotd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,17 +38,7 @@ def test_robotd_run_on_the_emulated_robot_puts_every_point_on_the_true_surfaces(
     )
     out = tmp_path / "out"
     done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "--config",
-            str(config),
-            "run",
-            "--once",
-            "--out",
-            str(out),
-        ],
+        robotd(config, "run", "--once", "--out", str(out)),
         capture_output=True,
         text=True,
         timeout=120,
@@ -170,7 +160,7 @@ def test_sigterm_mid_sweep_stops_cleanly_within_3_s_with_outputs_written(tmp_pat
     )
     out = tmp_path / "out"
     process = subprocess.Popen(
-        [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--out", str(out)],
+        robotd(config, "run", "--out", str(out)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -9,7 +9,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from robot.notify import Notifier, watchdog_period_s
+from tests.helpers import robotd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,16 +68,7 @@ def daemon_under_systemd(
     env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")
     env.pop("WATCHDOG_PID", None)
     process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "--config",
-            str(config),
-            "run",
-            "--out",
-            str(tmp_path / "out"),
-        ],
+        robotd(config, "run", "--out", str(tmp_path / "out")),
         env=env,
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
@@ -169,7 +160,7 @@ def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> Non
     config = tmp_path / "robotd.toml"
     config.write_text('[robot]\nhardware = "pi"\n')
     done = subprocess.run(
-        [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--once"],
+        robotd(config, "run", "--once"),
         capture_output=True,
         text=True,
         timeout=60,

@@ -7,7 +7,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from services.recording import (
     enospc_opener,
     read_recording,
 )
+from tests.helpers import robotd
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_SWEEP = (
@@ -141,16 +141,7 @@ def _start(tmp_path: Path, extra: str) -> subprocess.Popen[str]:
     config = tmp_path / "robotd.toml"
     config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + SWEEP + extra)
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "--config",
-            str(config),
-            "run",
-            "--out",
-            str(tmp_path / "out"),
-        ],
+        robotd(config, "run", "--out", str(tmp_path / "out")),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -224,14 +215,13 @@ def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> 
     listener.start()
     try:
         process = subprocess.run(
-            [sys.executable, "-m", "robot.cli", "--config", str(config), "run", "--once",
-             "--out", str(tmp_path / "out")],
+            robotd(config, "run", "--once", "--out", str(tmp_path / "out")),
             capture_output=True,
             text=True,
             cwd=ROOT,
             env=dict(os.environ, NOTIFY_SOCKET=str(notify)),
             timeout=120,
-        )  # fmt: skip
+        )
     finally:
         done.set()
         listener.join(timeout=2)

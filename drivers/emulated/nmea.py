@@ -11,15 +11,13 @@ simulator can talk like a receiver; the fault helpers make what real ports deliv
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import os
 import random
-import termios
-import tty
-from typing import Self
 
 from pynmea2 import NMEASentence
+
+from drivers.emulated.pty import PtyDevice
 
 
 def checksum(body: str) -> str:
@@ -116,18 +114,14 @@ def ubx_packet(class_id: int = 0x01, message_id: int = 0x07, payload: bytes = b"
     return b"\xb5\x62" + body + bytes([a, b])
 
 
-class NmeaPty:
+class NmeaPty(PtyDevice):
     """A pty pair; write to it with :meth:`write`, open :attr:`port_name` with pyserial."""
 
     def __init__(self, *, blocking: bool = True) -> None:
-        self.master_fd, self.slave_fd = os.openpty()
         #: With blocking=False a write that finds the pty full drops the data (counted in
         #: ``dropped``), like a UART whose reader is not keeping up.
-        os.set_blocking(self.master_fd, blocking)
+        super().__init__(blocking=blocking)
         self.dropped = 0
-        # Raw mode on the slave now, so nothing written before pyserial opens it is mangled.
-        tty.setraw(self.slave_fd, termios.TCSANOW)
-        self.port_name = os.ttyname(self.slave_fd)
         self.written = 0
 
     def write(self, data: bytes) -> None:
@@ -140,14 +134,3 @@ class NmeaPty:
                 return
             view = view[sent:]
             self.written += sent
-
-    def close(self) -> None:
-        for fd in (self.master_fd, self.slave_fd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -12,14 +12,13 @@ from __future__ import annotations
 import contextlib
 import os
 import select
-import termios
 import threading
-import tty
 from collections.abc import Callable
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
+from drivers.emulated.pty import PtyDevice
 from drivers.urg import UrgParameters, check_character, encode
 
 Array = np.ndarray[Any, Any]
@@ -36,13 +35,11 @@ def _item(text: bytes) -> bytes:
     return text + b";" + bytes([check_character(text)]) + b"\n"
 
 
-class UrgEmulator:
+class UrgEmulator(PtyDevice):
     """The sensor end of a pty; ``source`` gives each scan's 682 values in mm."""
 
     def __init__(self, source: Callable[[], Array] | None = None) -> None:
-        self.master_fd, self.slave_fd = os.openpty()
-        tty.setraw(self.slave_fd, termios.TCSANOW)
-        self.port_name = os.ttyname(self.slave_fd)
+        super().__init__()
         self.source = source or (lambda: np.full(_PARAMETERS.beams, 1000, dtype=np.int64))
         self.laser_on = False
         self.scip2 = False
@@ -139,12 +136,4 @@ class UrgEmulator:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for fd in (self.master_fd, self.slave_fd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().close()
