@@ -318,7 +318,7 @@ class Daemon:
         return (
             f"{health}station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
             f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
-            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']}, "
+            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']} ({s['i2c_error_percent']:.1f} %), "
             f"recording {s['recording']}, viewers {s['viewers']}"
         )
 
@@ -348,6 +348,7 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         done, total = self.sweeper.progress
+        errors = sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0
         gate = self.gate.gate
         return {
             "station": self.sweeper.station,
@@ -359,7 +360,9 @@ class Daemon:
             "motion_gate": gate.state.value if gate else "off",
             "pauses": len(gate.pauses) if gate else 0,
             "gps_fix": self.gps.has_fix,
-            "i2c_errors": sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0,
+            "i2c_errors": errors,
+            # Per LIDAR sample taken: a bus going bad shows as a rising rate, not a count.
+            "i2c_error_percent": 100.0 * errors / max(1, self.sweeper.stats.samples_taken),
             "blocked": self.guard.blocked.side if self.guard.blocked else "",
             "viewers": self.stream.viewers.count if self.stream is not None else 0,
             "recording": (

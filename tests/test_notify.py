@@ -94,6 +94,18 @@ def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: 
                 continue
         assert any(m.startswith("READY=1") for m in messages), messages
         assert any(m.startswith("STATUS=station") for m in messages), messages
+        status = next(m for m in messages if m.startswith("STATUS=station"))
+        for part in (
+            "points (",
+            "/s)",
+            "pauses",
+            "gps",
+            "i2c errors",
+            "%)",
+            "recording ok",
+            "viewers",
+        ):
+            assert part in status, (part, status)
         assert sum(m == "WATCHDOG=1" for m in messages) >= 4
         sent = time.monotonic()
         process.send_signal(signal.SIGTERM)
