@@ -33,7 +33,7 @@ from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
 from services.gps_service import GpsService
 from services.mapping.files import occupancy_percent, write_map
-from services.mapping.mapper import ROBOT_MATCH, Mapper, Scan, StationMapper, relative
+from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
 from services.messages import SweepPoint
 from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
@@ -75,10 +75,6 @@ def head_geometry(config: Config) -> HeadGeometry:
         (h.tilt_axis_forward_m, h.tilt_axis_up_m),
         (h.lidar_forward_m, h.lidar_up_m),
     )
-
-
-#: Largest turn between two URG scans (0.1 s) that still goes into the map, degrees.
-URG_MAP_MAX_TURN_DEG = 1.5
 
 
 class Daemon:
@@ -176,7 +172,7 @@ class Daemon:
         #: The 2D map of the sweep's horizontal ring, matched station by station.
         self.station_map = StationMapper()
         #: The 2D map of the URG-04LX, matched with every scan (when there is one).
-        self.urg_map: Mapper | None = None
+        self.urg_map = RobotScanMapper((config.urg.x_m, config.urg.y_m))
         self.urg_failures = 0
         #: Set once the compass is calibrated (or needs no calibration): before that the
         #: heading can be tens of degrees off, and scans put into the map would stay there.
@@ -272,7 +268,7 @@ class Daemon:
             [(x, y) for x, y, _, _ in self.result.station_poses],
             COLOUR_RANGE_M,
         )
-        mapper = self.urg_map or self.station_map.mapper
+        mapper = self.urg_map.mapper or self.station_map.mapper
         if mapper is not None:
             written += [f.name for f in write_map(self.out_dir, mapper.grid, mapper.trajectory)]
         self.result.outputs = written
@@ -401,7 +397,6 @@ class Daemon:
         u = self.config.urg
         loop = asyncio.get_running_loop()
         await self.heading_trusted.wait()
-        last_pose: tuple[float, float, float] | None = None
         next_publish = 0.0
         params = urg.parameters
         while True:
@@ -426,40 +421,14 @@ class Daemon:
                     "odometry_pose": list(pose),
                 },
             )
-            corrected = self._urg_add(
-                scan.ranges_m, scan.angles_rad, pose, last_pose, stamp_ns / 1e9
-            )
-            last_pose = pose
-            grid = self.urg_map.grid if self.urg_map is not None else None
+            corrected = self.urg_map.add(Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), pose)
+            grid = self.urg_map.grid
             if self.stream is not None and grid is not None and now >= next_publish:
                 self.stream.publish_map(
                     occupancy_percent(grid), grid.origin, grid.resolution, corrected, int(now * 1e9)
                 )
                 next_publish = now + 1.0
             await asyncio.sleep(u.period_s)
-
-    def _urg_add(
-        self,
-        ranges_m: Any,
-        angles_rad: Any,
-        pose: tuple[float, float, float],
-        last_pose: tuple[float, float, float] | None,
-        now_s: float,
-    ) -> tuple[float, float, float]:
-        if self.urg_map is None or last_pose is None:
-            self.urg_map = Mapper(
-                match=ROBOT_MATCH,
-                start=pose,
-                sensor_offset=(self.config.urg.x_m, self.config.urg.y_m),
-            )
-            odometry = None
-        else:
-            odometry = relative(last_pose, pose)
-        # While the robot turns fast a scan smears (the pose lags the body by up to one
-        # 20 ms pose update: 1.2 deg at 60 deg/s): match it, but keep it out of the map.
-        turning = odometry is not None and abs(odometry[2]) > math.radians(URG_MAP_MAX_TURN_DEG)
-        self.urg_map.update_map = not turning
-        return self.urg_map.add(Scan(ranges_m, angles_rad, now_s), odometry)
 
     async def _mission(self) -> None:
         cfg = self.config.sweep

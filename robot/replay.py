@@ -25,14 +25,15 @@ from typing import Any
 
 import numpy as np
 
+from drivers.urg import UrgParameters, UrgScan
 from robot.config import Config, load_config
-from robot.daemon import COLOUR_RANGE_M, URG_MAP_MAX_TURN_DEG, head_geometry
+from robot.daemon import COLOUR_RANGE_M, head_geometry
 from services.export import write_session
 from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import world_point
 from services.mapping.files import write_map
-from services.mapping.mapper import ROBOT_MATCH, Mapper, Scan, StationMapper, relative
+from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
 from services.messages import SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.recording import read_recording
@@ -77,8 +78,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     station_poses: list[tuple[float, float, float, int]] = []
     anchor: GeoAnchor | None = None
     samples = 0
-    urg_map: Mapper | None = None
-    urg_last: tuple[float, float, float] | None = None
+    urg_map = RobotScanMapper((cfg.urg.x_m, cfg.urg.y_m))
     for item in messages[1:]:
         m = item.message
         topic = item.topic
@@ -98,22 +98,10 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
             samples += 1
         elif topic == "/raw/urg":
             amin, amax, ares, afrt = (int(v) for v in m["steps"])
-            values = np.asarray(m["values_mm"], dtype=np.int64)
-            ranges = np.where(values >= 20, values / 1000.0, 0.0)
-            angles = (np.arange(amin, amax + 1) - afrt) * (2.0 * math.pi / ares)
+            angles = UrgParameters(ares=ares, amin=amin, amax=amax, afrt=afrt).angles()
+            urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
             px, py, pyaw = (float(v) for v in m["odometry_pose"])
-            pose = (px, py, pyaw)
-            if urg_map is None or urg_last is None:
-                urg_map = Mapper(
-                    match=ROBOT_MATCH, start=pose, sensor_offset=(cfg.urg.x_m, cfg.urg.y_m)
-                )
-                odometry = None
-            else:
-                odometry = relative(urg_last, pose)
-            turning = odometry is not None and abs(odometry[2]) > math.radians(URG_MAP_MAX_TURN_DEG)
-            urg_map.update_map = not turning
-            urg_last = pose
-            urg_map.add(Scan(ranges, angles, int(m["stamp_ns"]) / 1e9), odometry)
+            urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
         elif topic == "/sweep/step":
             point = _point(m, history, range_filter, head)
             measured[(point.station, point.step, point.attempt)] = point
@@ -142,7 +130,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     for number, (x, y, yaw, stamp_ns) in enumerate(station_poses, 1):
         station_points = sorted((p for p in points if p.station == number), key=lambda p: p.step)
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
-    mapper = urg_map or station_map.mapper
+    mapper = urg_map.mapper or station_map.mapper
     if mapper is not None:
         written += [f.name for f in write_map(out_dir, mapper.grid, mapper.trajectory)]
     if readback.truncated:

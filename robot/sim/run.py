@@ -217,7 +217,7 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
     """How the daemon's 2D map agrees with the true walls: the share of occupied cells
     within 1.5 cells of a true surface, and their RMS distance. The map is the URG-04LX's
     when there is one, else the sweep's horizontal ring, matched station by station."""
-    urg = daemon.urg_map
+    urg = daemon.urg_map.mapper
     grid = urg.grid if urg is not None else daemon.station_map.grid
     if grid is None:
         return {"occupied_cells": 0}

@@ -78,7 +78,6 @@ class Mapper:
         *,
         start: Pose = (0.0, 0.0, 0.0),
         sensor_offset: tuple[float, float] = (0.0, 0.0),
-        update_map: bool = True,
         settle_scans: int = 1,
         velocity_gain: float = 1.0,
     ) -> None:
@@ -86,7 +85,6 @@ class Mapper:
         self.matcher = ScanMatcher(match)
         self.pose: Pose = start
         self.sensor_offset = sensor_offset
-        self.update_map = update_map
         #: The first scans go into the map at the start pose unmatched: the map frame is
         #: their average, not one noisy scan (a robot stands still while it starts up).
         self.settle_scans = max(1, settle_scans)
@@ -106,13 +104,20 @@ class Mapper:
         )
         return pts, r
 
-    def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
-        """Localise ``scan`` (given the odometry increment since the last scan), then map it."""
+    def add(self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True) -> Pose:
+        """Localise ``scan`` (given the odometry increment since the last scan), then map it
+        (unless ``insert`` is False: matched only)."""
         pts, ranges = self.points(scan)
-        return self.add_points(pts, ranges, odometry, scan.time_s)
+        return self.add_points(pts, ranges, odometry, scan.time_s, insert=insert)
 
     def add_points(
-        self, pts: Array, ranges: Array, odometry: Pose | None = None, time_s: float = 0.0
+        self,
+        pts: Array,
+        ranges: Array,
+        odometry: Pose | None = None,
+        time_s: float = 0.0,
+        *,
+        insert: bool = True,
     ) -> Pose:
         """:meth:`add` for a scan already turned into base-frame points (N, 2) and ranges."""
         started = time.perf_counter()
@@ -132,7 +137,7 @@ class Mapper:
             self.pose = result.pose
         else:
             self.pose = guess
-        if self.update_map and len(pts):
+        if insert and len(pts):
             self.insert(pts, ranges)
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
@@ -199,3 +204,34 @@ class StationMapper:
         corrected = self.mapper.add_points(base, ranges, odometry, time_s)
         self.corrected.append(corrected)
         return corrected
+
+
+class RobotScanMapper:
+    """A 2D lidar on the moving robot (the URG-04LX): every scan matched to its map with the
+    odometry + compass pose as the first guess. The daemon runs it live, replay on the
+    recorded scans and poses, so both give the same map."""
+
+    #: Largest turn between two scans (0.1 s apart) that still goes into the map, degrees:
+    #: while the robot turns fast a scan smears (the pose lags the body by up to one 20 ms
+    #: pose update: 1.2 deg at 60 deg/s), so it is matched but kept out of the map.
+    max_turn_deg = 1.5
+
+    def __init__(self, sensor_offset: tuple[float, float] = (0.0, 0.0)) -> None:
+        self.sensor_offset = sensor_offset
+        self.mapper: Mapper | None = None
+        self.last_pose: Pose | None = None
+
+    @property
+    def grid(self) -> OccupancyGrid | None:
+        return None if self.mapper is None else self.mapper.grid
+
+    def add(self, scan: Scan, pose: Pose) -> Pose:
+        """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
+        if self.mapper is None or self.last_pose is None:
+            self.mapper = Mapper(match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset)
+            odometry = None
+        else:
+            odometry = relative(self.last_pose, pose)
+        self.last_pose = pose
+        turning = odometry is not None and abs(odometry[2]) > math.radians(self.max_turn_deg)
+        return self.mapper.add(scan, odometry, insert=not turning)
