@@ -49,7 +49,7 @@ class CalibrationSpin:
         self.compass, self.drive = robot.compass, robot.drive
         self.left, self.right = robot.left_encoder, robot.right_encoder
         enc = robot.config.encoders
-        self._metres_per_tick = math.pi * enc.wheel_diameter_m / enc.ticks_per_rev
+        self._metres_per_tick = enc.metres_per_tick
         self._track = enc.track_width_m
         self.samples: list[tuple[float, float]] = []
         self.yaw = 0.0

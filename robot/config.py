@@ -13,6 +13,7 @@ robot's config fails at start-up instead of silently running with a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -192,6 +193,11 @@ class EncodersSection:
     track_width_m: float = _num(0.15, 0.02, 2.0, "m")
     invert_left: bool = False
     invert_right: bool = False
+
+    @property
+    def metres_per_tick(self) -> float:
+        """Ground travelled per tick by a wheel of ``wheel_diameter_m``."""
+        return math.pi * self.wheel_diameter_m / self.ticks_per_rev
 
 
 @dataclass(frozen=True)

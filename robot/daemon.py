@@ -28,7 +28,7 @@ from robot.config import Config, to_toml
 from robot.hardware import Robot, calibration_path, state_directory
 from robot.notify import Notifier, watchdog_period_s
 from services.export import distance_colours, write_session
-from services.filters import make_filter
+from services.filters import RangeFilter, make_filter
 from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
 from services.gps_service import GpsService
@@ -68,6 +68,12 @@ class MissionResult:
     stream_port: int | None = None
 
 
+def range_filter(config: Config) -> RangeFilter:
+    """The configured filter of a step's samples (live and in replay alike)."""
+    sw = config.sweep
+    return make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha)
+
+
 def head_geometry(config: Config) -> HeadGeometry:
     h = config.head
     return HeadGeometry(
@@ -105,7 +111,7 @@ class Daemon:
             robot.right_encoder,
             robot.compass,
             self.i2c,
-            metres_per_tick=math.pi * enc.wheel_diameter_m / enc.ticks_per_rev,
+            metres_per_tick=enc.metres_per_tick,
             track_width_m=enc.track_width_m,
         )
         us = config.ultrasonic
@@ -152,7 +158,7 @@ class Daemon:
             self.i2c,
             self.pose,
             self.gate,
-            make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha),
+            range_filter(config),
             head_geometry(config),
             self._emit,
             release_when_idle=config.servos.release_when_idle,

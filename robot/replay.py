@@ -27,9 +27,8 @@ import numpy as np
 
 from drivers.urg import UrgParameters, UrgScan
 from robot.config import Config, load_config
-from robot.daemon import COLOUR_RANGE_M, head_geometry
+from robot.daemon import COLOUR_RANGE_M, head_geometry, range_filter
 from services.export import write_session
-from services.filters import make_filter
 from services.geo import GeoAnchor
 from services.geometry import world_point
 from services.mapping.files import write_map
@@ -64,12 +63,9 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         raise ReplayError(f"{path}: not a robotd recording (no /robotd/config first)")
     cfg = config or _config(messages[0].message["toml"], str(path))
     enc = cfg.encoders
-    estimator = PoseEstimator(
-        DiffDriveOdometry(math.pi * enc.wheel_diameter_m / enc.ticks_per_rev, enc.track_width_m)
-    )
+    estimator = PoseEstimator(DiffDriveOdometry(enc.metres_per_tick, enc.track_width_m))
     history = PoseHistory()
-    sw = cfg.sweep
-    range_filter = make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha)
+    filter_ = range_filter(cfg)
     head = head_geometry(cfg)
     measured: dict[tuple[int, int, int], SweepPoint] = {}
     points: list[SweepPoint] = []
@@ -103,7 +99,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
             px, py, pyaw = (float(v) for v in m["odometry_pose"])
             urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
         elif topic == "/sweep/step":
-            point = _point(m, history, range_filter, head)
+            point = _point(m, history, filter_, head)
             measured[(point.station, point.step, point.attempt)] = point
         elif topic == "/sweep/emit":
             key = (int(m["station"]), int(m["step"]), int(m["attempt"]))

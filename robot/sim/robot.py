@@ -446,7 +446,7 @@ class SimRobot:
             self.pose.x_m += forward * math.cos(mid)
             self.pose.y_m += forward * math.sin(mid)
             self.pose.yaw_rad = math.remainder(self.pose.yaw_rad + turn, 2 * math.pi)
-            metres_per_tick = math.pi * enc.wheel_diameter_m / enc.ticks_per_rev
+            metres_per_tick = enc.metres_per_tick
             # Encoders count wheel turns; a real wheel's turn is its own (scaled) size.
             for side, travel, scale in (
                 ("left", wheel_left, p.wheel_scale[0]),
