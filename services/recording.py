@@ -40,7 +40,6 @@ import logging
 import os
 import time
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Protocol
@@ -358,10 +357,6 @@ def read_recording(path: Path) -> Readback:
             truncated = True
             error = f"{type(exc).__name__}: {exc}"
     return Readback(messages, truncated, error)
-
-
-def iter_recordings(directory: Path) -> Iterator[Path]:
-    yield from sorted(directory.glob("robotd-*.mcap"))
 
 
 def enospc_opener(limit_bytes: int) -> Any:

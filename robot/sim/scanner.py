@@ -14,30 +14,23 @@ and leaves scatter as the world defines them (experiment 3).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from drivers.urg import UrgParameters
 from robot.sim.world import World, directions
 
 Array = np.ndarray[Any, Any]
 
-URG_STEPS_PER_TURN = 1024
-URG_FIRST_STEP = 44
-URG_LAST_STEP = 725
-URG_FRONT_STEP = 384
-URG_MIN_MM = 20
-URG_MAX_MM = 5600
-URG_BEAMS = URG_LAST_STEP - URG_FIRST_STEP + 1
+#: The URG-04LX's geometry and range limits, as its SCIP 2.0 PP reply gives them.
+URG = UrgParameters()
 
 
 def urg_angles() -> Array:
     """Beam angles (radians, counter-clockwise, 0 ahead) of the URG-04LX's 682 steps."""
-    steps = np.arange(URG_FIRST_STEP, URG_LAST_STEP + 1) - URG_FRONT_STEP
-    angles: Array = steps * (2.0 * math.pi / URG_STEPS_PER_TURN)
-    return angles
+    return URG.angles()
 
 
 @dataclass
@@ -70,7 +63,7 @@ class SimScanner:
         sigma = np.maximum(self.noise_floor_m, self.noise_fraction * np.where(finite, ranges, 0.0))
         noisy = ranges + self._rng.normal(0.0, 1.0, len(ranges)) * np.where(finite, sigma, 0.0)
         mm = np.where(
-            np.isfinite(noisy) & (noisy * 1000 >= URG_MIN_MM) & (noisy * 1000 <= URG_MAX_MM),
+            np.isfinite(noisy) & (noisy * 1000 >= URG.dmin_mm) & (noisy * 1000 <= URG.dmax_mm),
             np.round(noisy * 1000.0),
             0.0,
         )

@@ -106,20 +106,6 @@ def write_map(
     return written
 
 
-def read_pgm(data: bytes) -> Array:
-    """Pixels of a binary P5 PGM (for tests and for loading a saved map)."""
-    parts: list[bytes] = []
-    rest = data
-    while len(parts) < 4:
-        line, rest = rest.split(b"\n", 1)
-        if line.startswith(b"#"):
-            continue
-        parts.extend(line.split())
-    width, height = int(parts[1]), int(parts[2])
-    image: Array = np.frombuffer(rest[: width * height], dtype=np.uint8).reshape(height, width)
-    return image
-
-
 def wall_agreement(
     grid: OccupancyGrid, distance_to_walls: Any, *, tolerance_m: float | None = None
 ) -> dict[str, float]:

@@ -370,11 +370,6 @@ class OccupancyGrid:
         p: Array = 1.0 / (1.0 + np.exp(-scaled))
         return p
 
-    def occupied(self, threshold: float = 0.65) -> Array:
-        """Boolean mask of cells whose probability exceeds ``threshold`` (map_server's 0.65)."""
-        mask: Array = self.probability() > threshold
-        return mask
-
     def known(self) -> Array:
         mask: Array = self.evidence != 0
         return mask

@@ -57,16 +57,15 @@ class LoggedScan:
 class LogInfo:
     kind: str  # "breezyslam" or "carmen"
     sensor_offset: tuple[float, float]
-    max_range_m: float
 
 
 def detect(path: Path) -> LogInfo:
-    """Which format ``path`` is, from its name and first line; raises LogFormatError."""
+    """Which format ``path`` is, from its name; raises LogFormatError."""
     name = path.name
     if name.endswith((".log", ".log.gz", ".clf", ".clf.gz")):
-        return LogInfo("carmen", (0.0, 0.0), 40.0)
+        return LogInfo("carmen", (0.0, 0.0))
     if name.endswith(".dat"):
-        return LogInfo("breezyslam", (BREEZY_LASER_OFFSET_M, 0.0), 5.6)
+        return LogInfo("breezyslam", (BREEZY_LASER_OFFSET_M, 0.0))
     raise LogFormatError(f"{path}: unknown log format (expected .dat, .log or .log.gz)")
 
 

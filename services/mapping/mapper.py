@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.matcher import Match, MatchSettings, ScanMatcher
+from services.mapping.matcher import MatchSettings, ScanMatcher
 
 Array = np.ndarray[Any, Any]
 Pose = tuple[float, float, float]
@@ -65,7 +65,6 @@ class MapperStats:
     scans: int = 0
     #: Seconds per scan for the whole update (match + ray update + Eq. 1).
     seconds: list[float] = field(default_factory=list)
-    last_match: Match | None = None
 
 
 class Mapper:
@@ -126,7 +125,6 @@ class Mapper:
         guess = compose(self.pose, self.velocity if odometry is None else odometry)
         if self.stats.scans >= self.settle_scans and len(pts) >= 3:
             result = self.matcher.match(self.grid, pts, guess, prior=guess)
-            self.stats.last_match = result
             moved = relative(self.pose, result.pose)
             # The prediction's velocity is smoothed: raw, a static sensor's jitter would be
             # predicted back doubled (the last error again, plus its difference).
