@@ -225,11 +225,15 @@ class ScanMatcher:
                     damping = max(damping / 3.0, 1e-6)
                     # d(cost terms)/d(x, y, theta): gradient per metre, and per radian
                     # through the beam rotated a quarter turn (in cells).
-                    jac = np.stack((du * scale, dv * scale, dv * q[:, 0] - du * q[:, 1]))
+                    # Written into one buffer: np.stack costs more than the arithmetic here.
+                    jac = np.empty((3, len(r)))
+                    np.multiply(du, scale, out=jac[0])
+                    np.multiply(dv, scale, out=jac[1])
+                    np.subtract(dv * q[:, 0], du * q[:, 1], out=jac[2])
                     h = jac @ jac.T
                     g = jac @ r
                     if use_prior:
-                        h[np.diag_indices(3)] += w
+                        h[_DIAG] += w
                         g += w * np.array([prior_x - x, prior_y - y, dth_prior])
                     hessian = h
                 lhs = h.copy()
