@@ -16,10 +16,18 @@ topic                       schema                  what
 ``/robotd/log``             foxglove.Log            robotd's log lines
 ==========================  ======================  =========================================
 
-The SDK copies each message into a bounded per-client queue and drops the oldest when a
-viewer falls behind, so a slow or stalled viewer never slows the sweep. The server binds
-127.0.0.1 unless ``[stream] allow_remote`` says otherwise; reach it over ssh with
-``ssh -L 8765:localhost:8765 pi@robot``.
+The SDK copies each message into a bounded per-viewer outbox (``[stream] backlog_messages``)
+and drops the oldest when a viewer falls behind, so a slow or stalled viewer never slows the
+sweep. Viewers reach the SDK through :mod:`services.stream_gate`, which caps their number,
+the size and rate of what they send, and drops a viewer that has stopped reading. The
+stream binds 127.0.0.1 unless ``[stream] allow_remote`` says otherwise; reach it over ssh
+with ``ssh -L 8765:localhost:8765 pi@robot``.
+
+robotd's own log lines (loggers ``robotd.*``) go out on ``/robotd/log``: a logging handler
+queues them (bounded) and the publish task sends them from the event loop. Nothing is sent
+from inside a logging call: the SDK logs through Python's logging while it holds its own
+locks ("outbox full"), and a handler that published that line back into the SDK deadlocked
+the daemon with the GIL held.
 """
 
 from __future__ import annotations
@@ -27,6 +35,8 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import threading
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -65,6 +75,7 @@ from foxglove.websocket import Client, ServerListener
 from drivers.gps import GpsFix
 from services.messages import SweepPoint
 from services.odometry import Pose as RobotPose
+from services.stream_gate import StreamGate, ViewerLimits
 
 log = logging.getLogger("robotd.stream")
 
@@ -72,6 +83,10 @@ log = logging.getLogger("robotd.stream")
 POINT_STRIDE = 16
 _POINT = struct.Struct("<fffBBBB")
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+#: Log lines waiting for the publish task; past this the oldest are dropped (and counted).
+LOG_QUEUE_LINES = 1000
+#: How long close() waits for the SDK's server to stop before leaving it to process exit.
+STOP_TIMEOUT_S = 2.0
 
 
 def _stamp(ns: int) -> Timestamp:
@@ -147,6 +162,8 @@ class LiveStream:
         *,
         allow_remote: bool = False,
         name: str = "robotd",
+        limits: ViewerLimits | None = None,
+        backlog_messages: int = 256,
     ) -> None:
         if host not in LOOPBACK:
             if not allow_remote:
@@ -160,11 +177,22 @@ class LiveStream:
             )
         self.context = foxglove.Context()
         self.viewers = _Viewers()
+        # The SDK listens on loopback only, on a port of its own; viewers come through the gate.
         self.server = foxglove.start_server(
-            name=name, host=host, port=port, context=self.context, server_listener=self.viewers
+            name=name,
+            host="127.0.0.1",
+            port=0,
+            context=self.context,
+            server_listener=self.viewers,
+            message_backlog_size=backlog_messages,
         )
+        try:
+            self.gate = StreamGate(host, port, self.server.port, limits)
+        except BaseException:
+            self._stop_server()
+            raise
         self.host = host
-        self.port = self.server.port
+        self.port = self.gate.port
         ctx = self.context
         self.points = PointCloudChannel("/robotd/points", context=ctx)
         self.pose = PoseInFrameChannel("/robotd/pose", context=ctx)
@@ -175,7 +203,7 @@ class LiveStream:
         self.map = GridChannel("/robotd/map", context=ctx)
         self.map_pose = PoseInFrameChannel("/robotd/map_pose", context=ctx)
         self.status = foxglove.Channel("/robotd/status", context=ctx)
-        self.handler = _LogForwarder(self)
+        self.handler = _LogQueue()
         logging.getLogger().addHandler(self.handler)
         log.info("stream listening host=%s port=%d", host, self.port)
 
@@ -274,13 +302,55 @@ class LiveStream:
     def publish_status(self, status: dict[str, Any], stamp_ns: int) -> None:
         self.status.log(status, log_time=stamp_ns)
 
+    def publish_logs(self) -> int:
+        """Send the queued log lines (call from the event loop); returns how many."""
+        sent = 0
+        pending = self.handler.pending
+        while pending:
+            try:
+                record = pending.popleft()
+            except IndexError:  # emptied by a concurrent drain
+                break
+            ns = int(record.created * 1e9)
+            self.logs.log(
+                Log(
+                    timestamp=_stamp(ns),
+                    level=_LogQueue.LEVELS.get(record.levelno, LogLevel.Info),
+                    message=record.getMessage(),
+                    name=record.name,
+                    file=record.pathname,
+                    line=record.lineno,
+                ),
+                log_time=ns,
+            )
+            sent += 1
+        return sent
+
     def close(self) -> None:
+        """Cut every viewer and stop the server; returns within a few seconds whatever the
+        viewers do."""
         logging.getLogger().removeHandler(self.handler)
-        self.server.stop()
+        self.gate.close()
+        self._stop_server()
+
+    def _stop_server(self) -> None:
+        # With every viewer cut at the gate the SDK has nothing to wait for; should it wait
+        # anyway, the daemon does not: the thread is left to the process's exit.
+        stopper = threading.Thread(target=self.server.stop, name="robotd-stream-stop", daemon=True)
+        stopper.start()
+        stopper.join(STOP_TIMEOUT_S)
+        if stopper.is_alive():
+            log.error("stream server did not stop within %g s: left to exit", STOP_TIMEOUT_S)
 
 
-class _LogForwarder(logging.Handler):
-    _LEVELS: ClassVar[dict[int, LogLevel]] = {
+class _LogQueue(logging.Handler):
+    """Keeps robotd's own INFO-or-worse records for :meth:`LiveStream.publish_logs`.
+
+    Never calls the SDK (see the module's docstring); third-party records (the SDK's own
+    among them) stay out of the stream, so the stream cannot feed on its own complaints.
+    """
+
+    LEVELS: ClassVar[dict[int, LogLevel]] = {
         logging.DEBUG: LogLevel.Debug,
         logging.INFO: LogLevel.Info,
         logging.WARNING: LogLevel.Warning,
@@ -288,22 +358,10 @@ class _LogForwarder(logging.Handler):
         logging.CRITICAL: LogLevel.Fatal,
     }
 
-    def __init__(self, stream: LiveStream) -> None:
+    def __init__(self, capacity: int = LOG_QUEUE_LINES) -> None:
         super().__init__(logging.INFO)
-        self.stream = stream
+        self.pending: deque[logging.LogRecord] = deque(maxlen=capacity)
 
     def emit(self, record: logging.LogRecord) -> None:
-        try:
-            ns = int(record.created * 1e9)
-            level = self._LEVELS.get(record.levelno, LogLevel.Info)
-            message = Log(
-                timestamp=_stamp(ns),
-                level=level,
-                message=record.getMessage(),
-                name=record.name,
-                file=record.pathname,
-                line=record.lineno,
-            )
-            self.stream.logs.log(message, log_time=ns)
-        except Exception:  # a log handler must never raise into the code that logs
-            self.handleError(record)
+        if record.name == "robotd" or record.name.startswith("robotd."):
+            self.pending.append(record)  # deque.append is atomic; maxlen drops the oldest

@@ -3,20 +3,18 @@
 from __future__ import annotations
 
 import configparser
-import contextlib
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from robot.notify import Notifier, watchdog_period_s
-from tests.helpers import robotd
+from tests.helpers import daemon_under_systemd, robotd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,35 +49,6 @@ def test_watchdog_period_is_half_the_timeout_and_only_for_us(
     assert watchdog_period_s() is None
     monkeypatch.delenv("WATCHDOG_USEC")
     assert watchdog_period_s() is None
-
-
-@contextlib.contextmanager
-def daemon_under_systemd(
-    tmp_path: Path, config_text: str
-) -> Iterator[tuple[subprocess.Popen[bytes], socket.socket]]:
-    """The real daemon process as systemd starts it: NOTIFY_SOCKET on a datagram socket the
-    test owns, WATCHDOG_USEC = 1 s (pings every 0.5 s)."""
-    config = tmp_path / "robotd.toml"
-    config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + config_text)
-    path = tmp_path / "notify.sock"
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    server.bind(str(path))
-    server.settimeout(0.2)
-    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")
-    env.pop("WATCHDOG_PID", None)
-    process = subprocess.Popen(
-        robotd(config, "run", "--out", str(tmp_path / "out")),
-        env=env,
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        yield process, server
-    finally:
-        if process.poll() is None:
-            process.kill()
-        server.close()
 
 
 def test_the_daemon_process_speaks_ready_status_watchdog_and_stopping(tmp_path: Path) -> None:

@@ -240,8 +240,8 @@ def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> 
     assert len(seqs) > 100 and back.messages[0].topic == "/robotd/config"
 
 
-def _listening_inodes() -> dict[int, int]:
-    """inode -> port of every TCP socket in LISTEN state on this machine."""
+def _listening_inodes() -> dict[int, tuple[str, int]]:
+    """inode -> (hex address, port) of every TCP socket in LISTEN state on this machine."""
     found = {}
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         with open(table) as f:
@@ -249,7 +249,8 @@ def _listening_inodes() -> dict[int, int]:
             for line in f:
                 fields = line.split()
                 if fields[3] == "0A":  # TCP_LISTEN
-                    found[int(fields[9])] = int(fields[1].rsplit(":", 1)[1], 16)
+                    address, port = fields[1].rsplit(":", 1)
+                    found[int(fields[9])] = (address, int(port, 16))
     return found
 
 
@@ -267,10 +268,12 @@ def test_the_daemon_listens_on_the_stream_port_and_nothing_else(tmp_path: Path) 
             if target.startswith("socket:["):
                 inodes.add(int(target[8:-1]))
         listening = {i: p for i, p in _listening_inodes().items() if i in inodes}
-        assert len(listening) == 1, listening
-        (port,) = listening.values()
-        with socket.create_connection(("127.0.0.1", port), timeout=2):
-            pass  # it is the stream, on loopback
+        # The stream's front door, and the SDK's server behind it: both on 127.0.0.1.
+        assert len(listening) == 2, listening
+        assert all(address == "0100007F" for address, _ in listening.values()), listening
+        for _, port in listening.values():
+            with socket.create_connection(("127.0.0.1", port), timeout=2):
+                pass
         udp = [line for line in Path("/proc/net/udp").read_text().splitlines()[1:]]
         assert not any(int(line.split()[9]) in inodes for line in udp)
     finally:
