@@ -14,7 +14,10 @@ NMEA 4.1 RMC sentences whose nav-status field makes pynmea2 call a good fix inva
 Nothing is raised to the caller.
 
 A fix is output only when the receiver says it is valid: GGA fix quality 1-5 (GPS, DGPS,
-PPS, RTK fixed/float) with latitude and longitude present. Empty position fields never
+PPS, RTK fixed/float) with latitude and longitude present, and only when every field is
+possible on this planet (:func:`implausible`): a sentence with a valid checksum can still
+carry satellites ``inf``, latitude 95 or HDOP -5, and each such fix is dropped and counted
+as ``implausible_<field>``. Empty position fields never
 become 0, 0 (pynmea2 returns 0.0 for them). Sentences that carry a position must have a
 checksum. RMC contributes date, speed and course to the GGA fix of the same second; a
 receiver that sends RMC but no GGA gets fixes from RMC (status A, mode not N), each one
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import math
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -68,7 +72,8 @@ class NmeaDecoder:
     Feed it raw chunks with :meth:`feed`; it returns the fixes completed by that chunk.
     ``counters`` counts sentences by outcome: ``sentences`` (framed), ``fixes``,
     ``garbage_bytes``, ``non_ascii``, ``truncated``, ``too_long``, ``bad_checksum``,
-    ``no_checksum``, ``parse_error``, ``unknown_type``, ``no_fix``, ``bad_field``.
+    ``no_checksum``, ``parse_error``, ``unknown_type``, ``no_fix``, ``bad_field``, and
+    ``implausible_<field>`` for a fix with an impossible value.
     """
 
     def __init__(self) -> None:
@@ -124,19 +129,30 @@ class NmeaDecoder:
         except pynmea2.SentenceTypeError:
             self.counters["unknown_type"] += 1
             return None
-        except (pynmea2.ParseError, ValueError, TypeError):
+        except Exception:  # any other class a third-party parser raises on a bad line
             self.counters["parse_error"] += 1
             return None
         try:
             if isinstance(sentence, pynmea2.GGA):
                 self._gga_seen = True
-                return self._from_gga(sentence, received_ns)
-            if isinstance(sentence, pynmea2.RMC):
-                return self._from_rmc(sentence, received_ns)
-        except (ValueError, TypeError, AttributeError):
-            # pynmea2 converts lazily: a malformed field ("4807" for ddmm.mmmm) fails here.
+                fix = self._from_gga(sentence, received_ns)
+            elif isinstance(sentence, pynmea2.RMC):
+                fix = self._from_rmc(sentence, received_ns)
+            else:
+                return None
+        except Exception:
+            # pynmea2 converts lazily: a malformed field fails here, as ValueError ("4807"
+            # for ddmm.mmmm), OverflowError (satellites "1e400"), TypeError or others.
             self.counters["bad_field"] += 1
-        return None
+            return None
+        if fix is None:
+            return None
+        problem = implausible(fix)
+        if problem:
+            self.counters[f"implausible_{problem}"] += 1
+            return None
+        self.counters["fixes"] += 1
+        return fix
 
     def _from_gga(self, gga: pynmea2.GGA, received_ns: int) -> GpsFix | None:
         quality = gga.gps_qual if isinstance(gga.gps_qual, int) else 0
@@ -159,7 +175,6 @@ class NmeaDecoder:
             talker=gga.talker,
             received_ns=received_ns,
         )
-        self.counters["fixes"] += 1
         return fix
 
     def _from_rmc(self, rmc: pynmea2.RMC, received_ns: int) -> GpsFix | None:
@@ -194,7 +209,6 @@ class NmeaDecoder:
 
     def _release(self, held: GpsFix | None) -> GpsFix | None:
         if held is not None and not self._gga_seen:
-            self.counters["fixes"] += 1
             return held
         return None
 
@@ -202,7 +216,14 @@ class NmeaDecoder:
         """End of stream: the fix held back from an RMC-only receiver, if any."""
         held, self._held_rmc_fix = self._held_rmc_fix, None
         fix = self._release(held)
-        return [fix] if fix is not None else []
+        if fix is None:
+            return []
+        problem = implausible(fix)
+        if problem:
+            self.counters[f"implausible_{problem}"] += 1
+            return []
+        self.counters["fixes"] += 1
+        return [fix]
 
 
 def decode_fixes(chunks: Iterable[bytes]) -> Iterator[GpsFix]:
@@ -253,6 +274,42 @@ def _naive_time(value: dt.time) -> dt.time:
     return value.replace(tzinfo=None)
 
 
+#: What a fix may hold. Altitude: the Dead Sea shore to a high-altitude balloon's ceiling;
+#: HDOP: NMEA's field holds up to 99.99; satellites: a two-digit field (multi-constellation
+#: receivers report up to about 40); speed: faster than any ground robot can be is a
+#: glitch; dates: the years a two-digit NMEA year maps to that GPS has existed in.
+LIMITS = {
+    "altitude": (-500.0, 50_000.0),
+    "hdop": (0.0, 99.99),
+    "satellites": (0, 99),
+    "speed": (0.0, 100.0),
+    "course": (0.0, 360.0),
+}
+FIRST_YEAR, LAST_YEAR = 1980, 2079
+
+
+def implausible(fix: GpsFix) -> str:
+    """The first field of ``fix`` that no real fix can hold ("" when all are possible)."""
+    if not (math.isfinite(fix.latitude_deg) and -90.0 <= fix.latitude_deg <= 90.0):
+        return "latitude"
+    if not (math.isfinite(fix.longitude_deg) and -180.0 <= fix.longitude_deg <= 180.0):
+        return "longitude"
+    for name, value in (
+        ("altitude", fix.altitude_m),
+        ("hdop", fix.hdop),
+        ("satellites", fix.satellites),
+        ("speed", fix.speed_m_s),
+        ("course", fix.course_deg),
+    ):
+        lo, hi = LIMITS[name]
+        # "not inside" so that NaN, which compares false with everything, is caught.
+        if value is not None and not (lo <= value <= hi):
+            return name
+    if fix.date_utc is not None and not FIRST_YEAR <= fix.date_utc.year <= LAST_YEAR:
+        return "date"
+    return ""
+
+
 def _float(value: object) -> float | None:
     if value in (None, ""):
         return None
@@ -263,8 +320,13 @@ def _float(value: object) -> float | None:
 
 
 def _int(value: object) -> int | None:
+    """A count field; NaN and infinity are kept out by raising (the fix is a bad field)."""
     number = _float(value)
-    return None if number is None else int(number)
+    if number is None:
+        return None
+    if not math.isfinite(number) or number != int(number):
+        raise ValueError(f"not a whole number: {value!r}")
+    return int(number)
 
 
 def _speed(rmc: pynmea2.RMC | None) -> float | None:

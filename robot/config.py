@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -55,7 +57,8 @@ class ConfigError(ValueError):
     def __init__(self, file: str, key: str, message: str) -> None:
         self.file, self.key, self.message = file, key, message
         where = f"{file}: {key}: " if key else f"{file}: "
-        super().__init__(where + message)
+        # One line whatever the file's name or content holds.
+        super().__init__((where + message).replace("\r", "\\r").replace("\n", "\\n"))
 
 
 def _spec(
@@ -310,6 +313,14 @@ class StreamSection:
     #: Binding anything but loopback needs this, and logs a warning.
     allow_remote: bool = False
     camera_hz: float = _num(2.0, 0.1, 30.0, "Hz")
+    #: Viewers connected at once; one more is refused with a log line.
+    max_viewers: int = _num(8, 1, 256)
+    #: Messages the SDK keeps for a viewer that falls behind; past this the oldest go.
+    backlog_messages: int = _num(256, 16, 16384)
+    #: The largest message a viewer may send (subscribe requests are well under 1 kB).
+    max_inbound_kb: int = _num(64, 1, 16384, "kB")
+    #: A viewer that takes no byte for this long is dropped (its place is free again).
+    stalled_viewer_s: float = _num(30.0, 1.0, 3600.0, "s")
 
 
 @dataclass(frozen=True)
@@ -385,25 +396,48 @@ def load_config(
     name = str(path) if path is not None else "<built-in default>"
     data: dict[str, Any] = {}
     if path is not None:
-        try:
-            raw = Path(path).read_bytes()
-        except FileNotFoundError:
-            raise ConfigError(name, "", "no such file") from None
-        except OSError as exc:
-            raise ConfigError(name, "", f"cannot read: {exc.strerror}") from None
-        if len(raw) > 1_000_000:
-            raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
+        raw = _read_small_file(Path(path), name)
         try:
             data = tomllib.loads(raw.decode("utf-8"))
         except UnicodeDecodeError:
             raise ConfigError(name, "", "not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(name, "", f"not valid TOML: {exc}") from None
+        except ValueError as exc:  # an integer of more than 4,300 digits, for one
+            raise ConfigError(name, "", f"not a usable TOML value: {exc}") from None
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     config: Config = _build(Config, data, name, "")
     _check_consistency(config, name)
     return config
+
+
+#: A configuration is a few kB; anything larger is something else.
+MAX_CONFIG_BYTES = 1_000_000
+
+
+def _read_small_file(path: Path, name: str) -> bytes:
+    """The bytes of a regular file of at most :data:`MAX_CONFIG_BYTES`, checked before reading
+    (``/dev/zero`` is endless, a FIFO would block, a directory cannot be read)."""
+    try:
+        # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        with os.fdopen(fd, "rb") as stream:
+            info = os.fstat(stream.fileno())
+            if not stat.S_ISREG(info.st_mode):
+                raise ConfigError(name, "", "not a regular file")
+            if info.st_size > MAX_CONFIG_BYTES:
+                raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
+            raw: bytes = stream.read(MAX_CONFIG_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError(name, "", "no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(name, "", "not a regular file (a directory)") from None
+    except OSError as exc:
+        raise ConfigError(name, "", f"cannot read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:  # it grew while being read
+        raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
+    return raw
 
 
 def _build(cls: type[Any], data: Any, file: str, prefix: str) -> Any:
@@ -413,7 +447,7 @@ def _build(cls: type[Any], data: Any, file: str, prefix: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        key = prefix + unknown[0]
+        key = prefix + _shown_key(unknown[0])
         kind = "section" if not prefix else "key"
         raise ConfigError(
             file, key, f"unknown {kind}; expected one of: {', '.join(sorted(fields))}"
@@ -443,7 +477,7 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
     if origin is Literal:
         if value not in args:
             choices = ", ".join(repr(a) for a in args)
-            raise ConfigError(file, key, f"expected one of {choices}, got {value!r}")
+            raise ConfigError(file, key, f"expected one of {choices}, got {_short(value)}")
         return value
     if origin in (types.UnionType, typing.Union):
         # Only `T | None` appears: TOML has no null, so absence already means None.
@@ -452,28 +486,21 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
     if origin is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] is not str:
         # A list of [x, y] pairs (stations).
         if not isinstance(value, list) or not all(
-            isinstance(v, list)
-            and len(v) == 2
-            and all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
-            for v in value
+            isinstance(v, list) and len(v) == 2 and all(_finite(c) for c in v) for v in value
         ):
             raise ConfigError(
-                file, key, f"expected a list of [x, y] pairs in metres, got {value!r}"
+                file, key, f"expected a list of finite [x, y] pairs in metres, got {_short(value)}"
             )
         if not value:
             raise ConfigError(file, key, "expected at least one [x, y] station")
         return tuple((float(a), float(b)) for a, b in value)
     if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
-        if (
-            not isinstance(value, list)
-            or len(value) != 2
-            or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
-        ):
-            raise ConfigError(file, key, f"expected [x, y] in metres, got {value!r}")
+        if not isinstance(value, list) or len(value) != 2 or not all(_finite(c) for c in value):
+            raise ConfigError(file, key, f"expected finite [x, y] in metres, got {_short(value)}")
         return (float(value[0]), float(value[1]))
     if origin is tuple:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(file, key, f"expected a list of strings, got {value!r}")
+            raise ConfigError(file, key, f"expected a list of strings, got {_short(value)}")
         if key == "emulation.faults":
             for item in value:
                 if item not in FAULTS:
@@ -483,23 +510,37 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
         return tuple(value)
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(file, key, f"expected true or false, got {value!r}")
+            raise ConfigError(file, key, f"expected true or false, got {_short(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(file, key, f"expected an integer{_range_text(meta)}, got {value!r}")
+            raise ConfigError(
+                file, key, f"expected an integer{_range_text(meta)}, got {_short(value)}"
+            )
         _check_range(value, file, key, meta)
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(file, key, f"expected a number{_range_text(meta)}, got {value!r}")
-        _check_range(value, file, key, meta)
-        return float(value)
+            raise ConfigError(
+                file, key, f"expected a number{_range_text(meta)}, got {_short(value)}"
+            )
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond any float
+            number = math.inf
+        if not math.isfinite(number):
+            raise ConfigError(
+                file, key, f"expected a finite number{_range_text(meta)}, got {_short(value)}"
+            )
+        _check_range(number, file, key, meta)
+        return number
     if hint is str:
         if not isinstance(value, str):
-            raise ConfigError(file, key, f"expected a string, got {value!r}")
+            raise ConfigError(file, key, f"expected a string, got {_short(value)}")
         if key == "lidar.preset" and value not in PRESETS:
-            raise ConfigError(file, key, f"expected one of {', '.join(PRESETS)}, got {value!r}")
+            raise ConfigError(
+                file, key, f"expected one of {', '.join(PRESETS)}, got {_short(value)}"
+            )
         return value
     raise TypeError(f"config key {key} has an unsupported type {hint!r}")  # pragma: no cover
 
@@ -530,9 +571,37 @@ def _expected(meta: typing.Mapping[str, Any]) -> str:
 
 def _check_range(value: float, file: str, key: str, meta: typing.Mapping[str, Any]) -> None:
     lo, hi = meta.get("lo"), meta.get("hi")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        shown = f"{value} ({int(value):#04x})" if meta.get("hex") else f"{value:g}"
+    # Written as "not inside" so that NaN, which compares false with everything, is outside.
+    if not ((lo is None or lo <= value) and (hi is None or value <= hi)):
+        if isinstance(value, int) and abs(value) > 10**15:
+            shown = f"an integer of {len(str(abs(value)))} digits"
+        elif meta.get("hex"):
+            shown = f"{value} ({int(value):#04x})"
+        else:
+            shown = f"{value:g}"
         raise ConfigError(file, key, f"expected {_expected(meta)}, got {shown}")
+
+
+def _finite(value: Any) -> bool:
+    """A TOML number that is a finite float (not a bool, NaN, inf or a 400-digit integer)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _shown_key(key: str) -> str:
+    """A key as the one error line can show it: control characters and quotes escaped."""
+    if key.isidentifier() or all(c.isalnum() or c in "_-" for c in key):
+        return key
+    return repr(key)
 
 
 def validate(config: Config, file: str = "<derived configuration>") -> Config:

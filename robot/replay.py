@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from drivers.urg import UrgParameters, UrgScan
-from robot.config import Config, load_config
+from robot.config import Config, ConfigError, load_config
 from robot.daemon import COLOUR_RANGE_M, head_geometry, range_filter
 from services.export import write_session
 from services.geo import GeoAnchor
@@ -35,13 +35,17 @@ from services.mapping.files import write_map
 from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
 from services.messages import SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
-from services.recording import read_recording
+from services.recording import NotARecording, read_recording
 
 log = logging.getLogger("robotd.replay")
 
 
 class ReplayError(ValueError):
     """The file is not a robotd recording (no configuration, unreadable)."""
+
+
+#: What a recorded message with a missing, renamed or mistyped field raises when read.
+_BAD_MESSAGE = (LookupError, TypeError, ValueError, AttributeError, ArithmeticError)
 
 
 def _config(toml: str, name: str) -> Config:
@@ -57,11 +61,19 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     """Rebuild the session in ``path`` into ``out_dir``; returns what it found."""
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such recording")
-    readback = read_recording(path)
+    try:
+        readback = read_recording(path)
+    except (NotARecording, OSError) as exc:
+        raise ReplayError(
+            str(exc) if isinstance(exc, NotARecording) else f"{path}: {exc}"
+        ) from None
     messages = readback.messages
     if not messages or messages[0].topic != "/robotd/config":
         raise ReplayError(f"{path}: not a robotd recording (no /robotd/config first)")
-    cfg = config or _config(messages[0].message["toml"], str(path))
+    try:
+        cfg = config or _config(str(messages[0].message["toml"]), str(path))
+    except (KeyError, ConfigError) as exc:
+        raise ReplayError(f"{path}: its recorded configuration is unusable: {exc}") from None
     enc = cfg.encoders
     estimator = PoseEstimator(DiffDriveOdometry(enc.metres_per_tick, enc.track_width_m))
     history = PoseHistory()
@@ -74,52 +86,58 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     station_poses: list[tuple[float, float, float, int]] = []
     anchor: GeoAnchor | None = None
     samples = 0
+    skipped = 0
     urg_map = RobotScanMapper((cfg.urg.x_m, cfg.urg.y_m))
     for item in messages[1:]:
         m = item.message
         topic = item.topic
-        if topic == "/raw/wheels":
-            if "left" in m:
-                estimator.wheels(int(m["left"]), int(m["right"]))
-            history.append(estimator.pose(int(m["stamp_ns"])))
-        elif topic == "/raw/compass":
-            if m.get("reset"):
-                estimator.yaw_rad = None
-            elif m.get("absent"):
-                if estimator.yaw_rad is None:
-                    estimator.yaw_rad = 0.0
-            else:
-                estimator.compass(math.radians(90.0 - float(m["heading_deg"])), int(m["stamp_ns"]))
-        elif topic == "/raw/lidar":
-            samples += 1
-        elif topic == "/raw/urg":
-            amin, amax, ares, afrt = (int(v) for v in m["steps"])
-            angles = UrgParameters(ares=ares, amin=amin, amax=amax, afrt=afrt).angles()
-            urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
-            px, py, pyaw = (float(v) for v in m["odometry_pose"])
-            urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
-        elif topic == "/sweep/step":
-            point = _point(m, history, filter_, head)
-            measured[(point.station, point.step, point.attempt)] = point
-        elif topic == "/sweep/emit":
-            key = (int(m["station"]), int(m["step"]), int(m["attempt"]))
-            emitted = measured.get(key)
-            if emitted is None:
-                continue
-            slot = (emitted.station, emitted.step)
-            if slot in index:
-                points[index[slot]] = emitted
-            else:
-                index[slot] = len(points)
-                points.append(emitted)
-        elif topic == "/mission/station":
-            stations.append((float(m["x_m"]), float(m["y_m"])))
-            station_poses.append(
-                (float(m["x_m"]), float(m["y_m"]), float(m["yaw_rad"]), int(m["stamp_ns"]))
-            )
-        elif topic == "/gps/anchor":
-            anchor = GeoAnchor(m["latitude_deg"], m["longitude_deg"], m["altitude_m"])
-    path_rows = [(p.stamp_ns / 1e9, p.x_m, p.y_m, p.yaw_rad) for p in history.all()[::5]]
+        try:  # one damaged message (a renamed key, a flipped bit) costs that message only
+            if topic == "/raw/wheels":
+                if "left" in m:
+                    estimator.wheels(int(m["left"]), int(m["right"]))
+                history.append(estimator.pose(int(m["stamp_ns"])))
+            elif topic == "/raw/compass":
+                if m.get("reset"):
+                    estimator.yaw_rad = None
+                elif m.get("absent"):
+                    if estimator.yaw_rad is None:
+                        estimator.yaw_rad = 0.0
+                else:
+                    estimator.compass(
+                        math.radians(90.0 - float(m["heading_deg"])), int(m["stamp_ns"])
+                    )
+            elif topic == "/raw/lidar":
+                samples += 1
+            elif topic == "/raw/urg":
+                amin, amax, ares, afrt = (int(v) for v in m["steps"])
+                angles = UrgParameters(ares=ares, amin=amin, amax=amax, afrt=afrt).angles()
+                urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
+                px, py, pyaw = (float(v) for v in m["odometry_pose"])
+                urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
+            elif topic == "/sweep/step":
+                point = _point(m, history, filter_, head)
+                measured[(point.station, point.step, point.attempt)] = point
+            elif topic == "/sweep/emit":
+                key = (int(m["station"]), int(m["step"]), int(m["attempt"]))
+                emitted = measured.get(key)
+                if emitted is None:
+                    continue
+                slot = (emitted.station, emitted.step)
+                if slot in index:
+                    points[index[slot]] = emitted
+                else:
+                    index[slot] = len(points)
+                    points.append(emitted)
+            elif topic == "/mission/station":
+                stations.append((float(m["x_m"]), float(m["y_m"])))
+                station_poses.append(
+                    (float(m["x_m"]), float(m["y_m"]), float(m["yaw_rad"]), int(m["stamp_ns"]))
+                )
+            elif topic == "/gps/anchor":
+                anchor = GeoAnchor(m["latitude_deg"], m["longitude_deg"], m["altitude_m"])
+        except _BAD_MESSAGE:
+            skipped += 1
+    path_rows = history.path()
     out_dir.mkdir(parents=True, exist_ok=True)
     written = write_session(out_dir, points, path_rows, anchor, stations, COLOUR_RANGE_M)
     station_map = StationMapper()
@@ -128,9 +146,13 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
     mapper = urg_map.mapper or station_map.mapper
     if mapper is not None:
-        written += [f.name for f in write_map(out_dir, mapper.grid, mapper.trajectory)]
+        written += [f.name for f in write_map(out_dir, mapper.grid, mapper.trajectory.rows())]
     if readback.truncated:
         log.warning("recording ends early (%s): replayed up to its last record", readback.error)
+    if skipped or readback.corrupt:
+        log.warning(
+            "recording has damaged messages skipped=%d undecodable=%d", skipped, readback.corrupt
+        )
     return {
         "recording": str(path),
         "messages": len(messages),
@@ -138,6 +160,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         "points": sum(p.ok for p in points),
         "steps": len(points),
         "truncated": readback.truncated,
+        "skipped_messages": skipped + readback.corrupt,
         "outputs": sorted(written),
     }
 

@@ -38,13 +38,13 @@ import errno
 import json
 import logging
 import os
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Protocol
 
-from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
@@ -136,6 +136,16 @@ class Recorder:
         self._opened_s = 0.0
         self._last_flush_s = 0.0
         self._last_camera_s = -1e18
+        # fsync can take a second on an SD card: it runs in a thread of its own, never on the
+        # event loop. The lock keeps a file from being closed under a running fsync.
+        self._sync_lock = threading.RLock()
+        self._sync_wanted = threading.Event()
+        self._sync_error: OSError | None = None
+        self._stopping = False
+        self._syncer = threading.Thread(
+            target=self._sync_loop, name="robotd-recording-sync", daemon=True
+        )
+        self._syncer.start()
         self._open()
 
     @property
@@ -206,6 +216,9 @@ class Recorder:
 
     def record(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None:
         """Record one message (``seq`` and ``stamp_ns`` added); drops it after a failure."""
+        if self._sync_error is not None:
+            error, self._sync_error = self._sync_error, None
+            self._fail(error)
         if self._writer is None:
             self.dropped += 1
             return
@@ -255,11 +268,28 @@ class Recorder:
         self.counts[topic] += 1
 
     def _flush(self) -> None:
+        """Hand the buffered bytes to the kernel here; the syncer thread fsyncs them."""
         if self._file is None:
             return
         self._file.flush()
-        os.fsync(self._file.fileno())
+        self._sync_wanted.set()
         self._last_flush_s = time.monotonic()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._sync_wanted.wait()
+            self._sync_wanted.clear()
+            if self._stopping:
+                return
+            with self._sync_lock:
+                file = self._file
+                if file is None:
+                    continue
+                try:
+                    os.fsync(file.fileno())
+                except (OSError, ValueError) as exc:  # ValueError: closed meanwhile
+                    if isinstance(exc, OSError):
+                        self._sync_error = exc
 
     def flush(self) -> None:
         try:
@@ -277,25 +307,31 @@ class Recorder:
             self.messages,
         )
         self._writer = None
-        if self._file is not None:
-            with contextlib.suppress(OSError):
-                self._file.close()
-            self._file = None
+        with self._sync_lock:
+            if self._file is not None:
+                with contextlib.suppress(OSError):
+                    self._file.close()
+                self._file = None
 
     def _close_file(self) -> None:
         if self._writer is not None and self._file is not None:
             try:
                 self._writer.finish()  # type: ignore[no-untyped-call]
-                self._flush()
-                self._file.close()
+                self._file.flush()
+                with self._sync_lock:
+                    os.fsync(self._file.fileno())
+                    self._file.close()
             except OSError as exc:
                 self._fail(exc)
         self._writer = None
         self._file = None
 
     def close(self) -> None:
-        """Finish the file (summary and footer), flush, close."""
+        """Finish the file (summary and footer), fsync, close; stop the syncer."""
         self._close_file()
+        self._stopping = True
+        self._sync_wanted.set()
+        self._syncer.join(2.0)
 
 
 class RawRecorder(Protocol):
@@ -338,25 +374,49 @@ class Recorded:
 @dataclass
 class Readback:
     messages: list[Recorded]
-    #: True when the file ended before its footer (a power cut, SIGKILL, a full disk).
+    #: True when the file ended before its footer (a power cut, SIGKILL, a full disk) or a
+    #: record could not be read; ``messages`` holds everything before that point.
     truncated: bool
     error: str = ""
+    #: Messages whose payload was not a JSON object (a flipped bit): skipped.
+    corrupt: int = 0
+
+
+class NotARecording(ValueError):
+    """The path is not a file a recording can be read from (the message says why)."""
 
 
 def read_recording(path: Path) -> Readback:
-    """Every message of a recording in file order; a truncated file reads up to its end."""
+    """Every message of a recording in file order.
+
+    Never raises for what is inside the file: a truncated or damaged file reads up to the
+    first record that cannot be read (``truncated``, ``error``), and a message whose payload
+    does not decode is skipped and counted (``corrupt``). Raises :class:`NotARecording` for
+    a path that is not a regular file, before opening it (a FIFO would block).
+    """
+    if path.exists() and not path.is_file():
+        raise NotARecording(f"{path}: not a regular file")
     messages: list[Recorded] = []
     truncated = False
     error = ""
+    corrupt = 0
     with path.open("rb") as stream:
         reader = NonSeekingReader(stream, validate_crcs=True)
         try:
             for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                messages.append(Recorded(channel.topic, message.log_time, json.loads(message.data)))
-        except (McapError, EOFError, ValueError, json.JSONDecodeError) as exc:
+                try:
+                    payload = json.loads(message.data)
+                except (ValueError, UnicodeDecodeError, RecursionError):
+                    corrupt += 1
+                    continue
+                if not isinstance(payload, dict):
+                    corrupt += 1
+                    continue
+                messages.append(Recorded(channel.topic, message.log_time, payload))
+        except Exception as exc:  # the mcap reader raises struct.error, McapError, EOFError...
             truncated = True
             error = f"{type(exc).__name__}: {exc}"
-    return Readback(messages, truncated, error)
+    return Readback(messages, truncated, error, corrupt)
 
 
 def enospc_opener(limit_bytes: int) -> Any:
