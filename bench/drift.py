@@ -126,7 +126,7 @@ def run(
             result.series.append((k + 1, dx, dy, dth))
     result.dx_m, result.dy_m, result.dtheta_deg = result.series[-1][1:]
     result.max_abs_dxy_m, result.max_abs_dtheta_deg = worst_xy, worst_th
-    result.ms_per_scan_median = float(np.median(mapper.stats.seconds) * 1e3)
+    result.ms_per_scan_median = float(np.median(mapper.stats.seconds_array()) * 1e3)
     mean = np.mean(np.array(tail), axis=0)
     result.mean_last_10s = (float(mean[0]), float(mean[1]), float(mean[2]))
     return result

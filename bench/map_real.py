@@ -43,7 +43,7 @@ def run_log(path: Path, *, odometry: bool, field: str, out: Path | None) -> dict
     start = scans[0].reference or (0.0, 0.0, 0.0)
     mapper = Mapper(GridSettings(field=field), start=start, sensor_offset=info.sensor_offset)  # type: ignore[arg-type]
     poses = [mapper.add(s.scan, s.odometry if odometry else None) for s in scans]
-    seconds = np.asarray(mapper.stats.seconds[1:])  # the first scan is not matched
+    seconds = mapper.stats.seconds_array()[1:]  # the first scan is not matched
     result: dict[str, Any] = {
         "log": path.name,
         "scans": len(scans),
@@ -75,7 +75,7 @@ def run_log(path: Path, *, odometry: bool, field: str, out: Path | None) -> dict
             odometry_deg_median=float(np.median(odo_r)),
         )
     if out is not None:
-        write_map(out / path.name.split(".")[0], mapper.grid, mapper.trajectory)
+        write_map(out / path.name.split(".")[0], mapper.grid, mapper.trajectory.rows())
     return result
 
 

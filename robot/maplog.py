@@ -55,8 +55,8 @@ def map_log(
             progress.flush()
     if progress is not None:
         progress.write("\n")
-    written = write_map(out_dir, mapper.grid, mapper.trajectory)
-    seconds = np.asarray(mapper.stats.seconds)
+    written = write_map(out_dir, mapper.grid, mapper.trajectory.rows())
+    seconds = mapper.stats.seconds_array()
     x, y, th = mapper.pose
     return {
         "log": str(log),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+from collections import deque
 
 log = logging.getLogger("robotd.notify")
 
@@ -21,7 +22,8 @@ log = logging.getLogger("robotd.notify")
 class Notifier:
     def __init__(self, address: str | None = None) -> None:
         self.address = address if address is not None else os.environ.get("NOTIFY_SOCKET", "")
-        self.sent: list[str] = []
+        #: The last datagrams sent (for tests and ``robotd check``), bounded.
+        self.sent: deque[str] = deque(maxlen=256)
         self.dropped = 0
 
     @property

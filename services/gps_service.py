@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections import deque
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from services.geo import GeoAnchor, enu_to_geodetic
 from services.pose import PoseService
 from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
+
+#: Fixes kept in memory (one a second from a usual receiver: the last hour).
+RECENT_FIXES = 3600
 
 log = logging.getLogger("robotd.gps")
 
@@ -38,13 +42,20 @@ class GpsService:
         self.pose = pose
         self.anchor = origin
         self.anchor_source = "configured origin" if origin else ""
-        self.fixes: list[GpsFix] = []
+        #: The latest fixes (one a second: the last hour); ``fix_count`` counts them all.
+        self.fixes: deque[GpsFix] = deque(maxlen=RECENT_FIXES)
+        self.fix_count = 0
         self.poll_s = poll_s
         self.recorder: RawRecorder = NullRecorder()
 
     @property
     def has_fix(self) -> bool:
         return bool(self.fixes)
+
+    def fixes_since(self, count: int) -> list[GpsFix]:
+        """The fixes after the first ``count`` (those still kept)."""
+        new = min(self.fix_count - count, len(self.fixes))
+        return list(self.fixes)[len(self.fixes) - new :] if new > 0 else []
 
     def _anchor_from(self, fix: GpsFix) -> GeoAnchor:
         here = self.pose.latest()
@@ -75,6 +86,7 @@ class GpsService:
                 )
             for fix in fixes:
                 self.fixes.append(fix)
+                self.fix_count += 1
                 if self.anchor is None:
                     self.anchor = self._anchor_from(fix)
                     self.anchor_source = "first fix"

@@ -25,6 +25,8 @@ import bisect
 import math
 from dataclasses import dataclass
 
+from services.history import Thinned
+
 
 @dataclass(frozen=True)
 class Pose:
@@ -120,13 +122,25 @@ class PoseEstimator:
 class PoseHistory:
     """Timestamped poses; :meth:`at` interpolates (yaw along the shorter way round).
 
-    Bounded: keeps the last ``capacity`` poses.
+    Bounded twice over, so a daemon that runs for days holds a fixed amount:
+
+    - the last ``capacity`` poses (at 50 updates a second the default is 2 minutes) for
+      :meth:`at`, which is asked only about the last seconds (a sweep step's middle);
+    - :meth:`path`: every 5th pose since the start as ``(t_s, x_m, y_m, yaw_rad)`` rows, in
+      a :class:`~services.history.Thinned` array (every other row dropped, the stride
+      doubled, each time it reaches ``path_capacity``), so the whole run stays in the path
+      at a resolution that coarsens slowly (one pose a second after about 14 h).
     """
 
-    def __init__(self, capacity: int = 100_000) -> None:
+    PATH_STRIDE = 5
+
+    def __init__(self, capacity: int = 6_000, path_capacity: int = 50_000) -> None:
         self.capacity = capacity
+        self.path_capacity = path_capacity
         self._stamps: list[int] = []
         self._poses: list[Pose] = []
+        self._path = Thinned(4, path_capacity)
+        self._appended = 0
 
     def __len__(self) -> int:
         return len(self._poses)
@@ -136,7 +150,11 @@ class PoseHistory:
             raise ValueError("poses must be appended in time order")
         self._stamps.append(pose.stamp_ns)
         self._poses.append(pose)
-        if len(self._poses) > self.capacity:
+        if self._appended % self.PATH_STRIDE == 0:
+            self._path.append(pose.stamp_ns / 1e9, pose.x_m, pose.y_m, pose.yaw_rad)
+        self._appended += 1
+        # Dropped a tenth at a time: deleting from a list's front is O(n), so not per append.
+        if len(self._poses) > self.capacity + self.capacity // 10:
             drop = len(self._poses) - self.capacity
             del self._stamps[:drop], self._poses[:drop]
 
@@ -144,7 +162,13 @@ class PoseHistory:
         return self._poses[-1] if self._poses else None
 
     def all(self) -> list[Pose]:
+        """The poses :meth:`at` can interpolate between (the last ``capacity`` or so)."""
         return list(self._poses)
+
+    def path(self) -> list[tuple[float, float, float, float]]:
+        """The whole run's path, ``(t_s, x_m, y_m, yaw_rad)`` rows: every 5th pose, thinned
+        as described above."""
+        return [(t, x, y, yaw) for t, x, y, yaw in self._path.array().tolist()]
 
     def at(self, stamp_ns: int) -> Pose:
         """The pose at ``stamp_ns``; clamped to the first/last pose outside their span."""

@@ -67,8 +67,19 @@ def test_pose_history_interpolates_including_across_pi() -> None:
 
 
 def test_pose_history_is_bounded() -> None:
-    history = PoseHistory(capacity=10)
-    for k in range(25):
+    history = PoseHistory(capacity=10, path_capacity=8)
+    for k in range(1000):
         history.append(Pose(k, float(k), 0.0, 0.0))
-    assert len(history) == 10
-    assert history.at(0).x_m == 15.0
+        assert len(history) <= 11  # trimmed a tenth at a time
+        assert len(history.path()) <= 8
+    assert history.at(0).x_m >= 989.0  # the oldest kept
+    path = [row[1] for row in history.path()]
+    assert path[0] == 0.0 and path[-1] >= 1000 - 5 * 128  # the whole run, thinned
+    assert path == sorted(path)
+
+
+def test_pose_history_path_is_every_fifth_pose_until_it_fills() -> None:
+    history = PoseHistory(capacity=10, path_capacity=1000)
+    for k in range(100):
+        history.append(Pose(k, float(k), 0.0, 0.0))
+    assert [row[1] for row in history.path()] == [float(k) for k in range(0, 100, 5)]

@@ -13,6 +13,7 @@ import contextlib
 import os
 import select
 import threading
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -46,7 +47,8 @@ class UrgEmulator(PtyDevice):
         self.corrupt_next = False
         self.silent = False
         self.garbage = b""
-        self.commands: list[bytes] = []
+        #: The latest commands received, in order (bounded: a daemon polls for days).
+        self.commands: deque[bytes] = deque(maxlen=10_000)
         self.time_ms = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="urg-emulator", daemon=True)

@@ -15,7 +15,11 @@ simulated time, as a blocking call occupies the real one.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import contextvars
 import selectors
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from drivers.emulated.timing import ManualTiming
@@ -30,6 +34,11 @@ class _JumpingSelector(selectors.DefaultSelector):
         ready: list[Any] = super().select(0)
         if ready or timeout == 0:
             return ready
+        if self.loop is not None and self.loop.holds:
+            # Work is running in a thread (see hold_clock): wait for it in real time, and
+            # let no simulated time pass meanwhile.
+            real = 0.05 if timeout is None else min(timeout, 0.05)
+            return list(super().select(real))
         if timeout is None or self.loop is None:
             # Nothing scheduled: only a real event (signal, thread) can make progress.
             return list(super().select(timeout))
@@ -43,9 +52,54 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         super().__init__(selector)
         selector.loop = self
         self._now = start_s
+        #: Jobs running in threads while simulated time stands still (see hold_clock).
+        self.holds = 0
+        #: The longest real time one callback (a task's step, a timer) held the loop: the
+        #: loop's worst stall, measured here rather than by a probe task of the daemon's,
+        #: which would change the order of a simulated run's callbacks.
+        self.longest_stall_s = 0.0
 
     def time(self) -> float:
         return self._now
+
+    # Every callback runs through _timed (call_later goes through call_at). One Python call
+    # more per callback; the order of callbacks is unchanged.
+    def call_soon(  # type: ignore[override]
+        self,
+        callback: Callable[..., object],
+        *args: Any,
+        context: contextvars.Context | None = None,
+    ) -> asyncio.Handle:
+        return super().call_soon(self._timed, callback, *args, context=context)
+
+    def call_at(  # type: ignore[override]
+        self,
+        when: float,
+        callback: Callable[..., object],
+        *args: Any,
+        context: contextvars.Context | None = None,
+    ) -> asyncio.TimerHandle:
+        return super().call_at(when, self._timed, callback, *args, context=context)
+
+    def _timed(self, callback: Callable[..., object], *args: Any) -> None:
+        started = time.perf_counter()
+        try:
+            callback(*args)
+        finally:
+            held = time.perf_counter() - started
+            if held > self.longest_stall_s:
+                self.longest_stall_s = held
+
+    @contextlib.contextmanager
+    def hold_clock(self) -> Iterator[None]:
+        """Simulated time stands still inside: a job handed to a thread (writing the outputs)
+        takes no simulated time, however long it takes in real time, so a run stays the same
+        for a seed while the loop keeps serving real events."""
+        self.holds += 1
+        try:
+            yield
+        finally:
+            self.holds -= 1
 
     def advance(self, seconds: float) -> None:
         if seconds > 0:

@@ -44,6 +44,7 @@ from robot.sim.scenarios import Scenario
 from robot.sim.world import cast_cylinder, directions
 from services.geo import GeoAnchor, enu_to_geodetic
 from services.geometry import HeadGeometry, robot_frame_points
+from services.history import Thinned
 
 #: The LIDAR-Lite v3's typical measurement rate: an acquisition takes 1/270 s.
 LIDAR_ACQUISITION_S = 1.0 / 270.0
@@ -92,6 +93,8 @@ class TimedPWMPin(MockPWMPin):  # type: ignore[misc]
             t = self._factory.timing.monotonic()
             self._state = value
             self.states.append(type(self.states[0])(t - self._last_change, value))
+            if len(self.states) > 2000:  # gpiozero's mock pins keep every edge: bounded here
+                del self.states[1:1001]
             self._last_change = t
             return True
         return False
@@ -144,7 +147,8 @@ class SimRobot:
         self._lock = threading.RLock()
         self._last_step = timing.monotonic()
         self._last_moved = timing.monotonic()
-        self.truth: list[tuple[float, float, float, float]] = []
+        #: (time_s, x_m, y_m, yaw_rad) every 50 ms of simulated time: the ground truth.
+        self.truth = Thinned(4, 200_000)
         self.head_deg = [0.0, 0.0]
         self.head = HeadGeometry(
             pan_axis_m=(
@@ -239,7 +243,7 @@ class SimRobot:
         )
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self.person_pixels: list[tuple[float, int]] = []
+        self.person_pixels = Thinned(2, 200_000)
         self._events: list[tuple[float, int, Callable[[], None]]] = []
         self._range_key: tuple[float, ...] = ()
         self._range_value = math.inf
@@ -378,7 +382,7 @@ class SimRobot:
                 image = np.where(figure, 35.0, image)
                 area = int(figure.sum())
             #: (time, pixels of the person in the frame): the ground truth of "in view".
-            self.person_pixels.append((t, area))
+            self.person_pixels.append(t, area)
         grey = np.clip(image + self._noise[sequence % len(self._noise)], 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
 
@@ -461,7 +465,7 @@ class SimRobot:
                     self.encoders[side].step(sign * ticks)
                     self._wheel_travel[side] -= ticks * metres_per_tick
         if not self.truth or now - self.truth[-1][0] >= 0.05:
-            self.truth.append((now, self.pose.x_m, self.pose.y_m, self.pose.yaw_rad))
+            self.truth.append(now, self.pose.x_m, self.pose.y_m, self.pose.yaw_rad)
 
     def _trigger_walkers(self, now: float) -> None:
         k = self.scenario.walker_station

@@ -112,8 +112,13 @@ def run_sim(
     stream: bool = True,
     max_sim_s: float = 6 * 3600.0,
     on_daemon: Any = None,
+    idle_s: float = 0.0,
+    background: list[tuple[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Run a scenario to completion; returns the summary (also written to summary.json)."""
+    """Run a scenario to completion; returns the summary (also written to summary.json).
+
+    ``idle_s``: after the mission the daemon stays up this many simulated seconds, idle and
+    streaming as on the robot (soak runs); ``background``: more (name, coroutine) tasks."""
     chosen = scenario(name, seed)
     out = out_dir or default_out_dir(name)
     out.mkdir(parents=True, exist_ok=True)
@@ -151,15 +156,23 @@ def run_sim(
             )
             stop.set()
 
-        background: list[tuple[str, Any]] = [
+        async def idle_then_stop() -> None:
+            await daemon.mission_done.wait()
+            await asyncio.sleep(idle_s)
+            stop.set()
+
+        tasks: list[tuple[str, Any]] = [
             ("progress", progress.run()),
             ("time-limit", time_limit()),
+            *(background or []),
         ]
+        if idle_s > 0:
+            tasks.append(("idle", idle_then_stop()))
         if realtime:
             sim.start_thread()
         else:
-            background.append(("sim-body", sim.run_async()))
-        result = loop.run_until_complete(daemon.run(once=True, stop=stop, background=background))
+            tasks.append(("sim-body", sim.run_async()))
+        result = loop.run_until_complete(daemon.run(once=idle_s <= 0, stop=stop, background=tasks))
     finally:
         progress.show(final=True)
         robot.close()
@@ -180,7 +193,7 @@ def run_sim(
 
 
 def _true_pose_at(sim: SimRobot, t: float) -> tuple[float, float, float]:
-    times = np.array([row[0] for row in sim.truth])
+    times = sim.truth.array()[:, 0]
     i = int(np.clip(np.searchsorted(times, t), 0, len(times) - 1))
     _, x, y, yaw = sim.truth[i]
     return x, y, yaw
@@ -199,7 +212,7 @@ def _moving_in_view_intervals(
     intervals: list[tuple[float, float]] = []
     previous_t: float | None = None
     start: float | None = None
-    for t, area in sim.person_pixels:
+    for t, area in sim.person_pixels.rows():
         moving = any(w.moving(t) for w in chosen.world.walkers)
         inside = moving and area >= min_area_px
         if inside and start is None:
@@ -247,7 +260,7 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
         summary["final_yaw_error_deg"] = round(
             abs(math.degrees(math.remainder(yaw - true.yaw_rad, 2 * math.pi))), 3
         )
-        summary["ms_per_scan_median"] = round(float(np.median(urg.stats.seconds)) * 1e3, 3)
+        summary["ms_per_scan_median"] = round(float(np.median(urg.stats.seconds_array())) * 1e3, 3)
     else:
         summary["stations_matched"] = len(daemon.station_map.corrected)
     return summary
@@ -333,9 +346,10 @@ def summarise(
         "gps": {
             "anchor": dataclasses.asdict(result.anchor) if result.anchor else None,
             "anchor_source": result.anchor_source or "none: local coordinates only",
-            "fixes": len(daemon.gps.fixes),
+            "fixes": daemon.gps.fix_count,
         },
         "sim_time_s": round(result.sim_time_s, 3),
         "wall_time_s": round(wall_s, 3),
+        "worst_loop_lag_ms": round(result.worst_loop_lag_s * 1e3, 1),
         "outputs": sorted([*result.outputs, "summary.json"]),
     }

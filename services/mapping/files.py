@@ -82,14 +82,14 @@ def png_bytes(grid: OccupancyGrid, path_xy: Sequence[tuple[float, float]]) -> by
     return bytes(encoded.tobytes())
 
 
-def trajectory_csv(trajectory: Sequence[tuple[float, float, float, float]]) -> bytes:
+def trajectory_csv(trajectory: Sequence[tuple[float, ...]]) -> bytes:
     lines = ["time_s,x_m,y_m,theta_rad"]
     lines += [f"{t:.6f},{x:.5f},{y:.5f},{th:.6f}" for t, x, y, th in trajectory]
     return ("\n".join(lines) + "\n").encode()
 
 
 def write_map(
-    out_dir: Path, grid: OccupancyGrid, trajectory: Sequence[tuple[float, float, float, float]]
+    out_dir: Path, grid: OccupancyGrid, trajectory: Sequence[tuple[float, ...]]
 ) -> list[Path]:
     """Write map.pgm, map.yaml, map.png and trajectory.csv into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -373,3 +373,12 @@ class OccupancyGrid:
     def known(self) -> Array:
         mask: Array = self.evidence != 0
         return mask
+
+    def snapshot(self) -> OccupancyGrid:
+        """A copy that :meth:`probability`, :meth:`known` and the writers can read in another
+        thread while this grid goes on being updated (the matching pyramid is not copied)."""
+        copy = object.__new__(OccupancyGrid)
+        copy.__dict__.update(self.__dict__)
+        copy.evidence = self.evidence.copy()
+        copy.inhibited = self.inhibited.copy()
+        return copy

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.matcher import MatchSettings, ScanMatcher
 
@@ -63,8 +64,12 @@ def wrap(angle: float) -> float:
 @dataclass
 class MapperStats:
     scans: int = 0
-    #: Seconds per scan for the whole update (match + ray update + Eq. 1).
-    seconds: list[float] = field(default_factory=list)
+    #: Seconds per scan for the whole update (match + ray update + Eq. 1), thinned past
+    #: 100,000 scans (:class:`~services.history.Thinned`: the distribution is kept).
+    seconds: Thinned = field(default_factory=lambda: Thinned(1))
+
+    def seconds_array(self) -> Array:
+        return self.seconds.array()[:, 0]
 
 
 class Mapper:
@@ -90,7 +95,9 @@ class Mapper:
         self.velocity: Pose = (0.0, 0.0, 0.0)
         #: Weight of the newest matched motion in the predicted velocity (1: no smoothing).
         self.velocity_gain = velocity_gain
-        self.trajectory: list[tuple[float, float, float, float]] = []
+        #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 200,000 scans,
+        #: five and a half hours at 10 scans a second).
+        self.trajectory = Thinned(4, 200_000)
         self.stats = MapperStats()
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
@@ -139,7 +146,7 @@ class Mapper:
             self.insert(pts, ranges)
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
-        self.trajectory.append((time_s, *self.pose))
+        self.trajectory.append(time_s, *self.pose)
         return self.pose
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
