@@ -280,8 +280,10 @@ def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:
     )
     daemon = Daemon(config, robot, out)
     result = asyncio.run(daemon.run(once=args.once))
-    good = sum(p.ok for p in result.points)
-    print(f"{good} points, {len(result.points) - good} failed steps, outputs in {out}")
+    if result.output_error:
+        print(f"robotd: outputs not written: {result.output_error}", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"{result.points_ok} points, {result.steps_failed} failed steps, outputs in {out}")
     return EXIT_OK
 
 
@@ -301,6 +303,7 @@ def _summary_text(summary: dict[str, Any]) -> str:
     lines.append(
         f"points taken while the person moved in view: {summary['points_taken_while_person_moved_in_view']}"
     )
+    lines.append(f"event loop: longest stall {summary['worst_loop_lag_ms']:.0f} ms")
     return "\n".join(lines)
 
 

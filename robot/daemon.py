@@ -19,6 +19,7 @@ import logging
 import math
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,7 @@ from services.obstacles import ObstacleGuard
 from services.pose import PoseService
 from services.recording import NullRecorder, Recorder, RecordingSettings, enospc_opener
 from services.sweep import Navigator, SweepPattern, SweepService
-from services.workers import DeviceWorker
+from services.workers import DeviceWorker, off_loop
 
 log = logging.getLogger("robotd.daemon")
 
@@ -49,6 +50,9 @@ log = logging.getLogger("robotd.daemon")
 COLOUR_RANGE_M = 8.0
 #: Wait at a station before sweeping: five stationary compass time constants.
 HEADING_SETTLE_S = 1.5
+#: How often the loop-lag monitor looks, and the stall it logs.
+LAG_PROBE_S = 0.05
+LAG_LOG_S = 0.1
 
 
 @dataclass
@@ -66,6 +70,13 @@ class MissionResult:
     wall_time_s: float = 0.0
     stats: dict[str, Any] = field(default_factory=dict)
     stream_port: int | None = None
+    #: Why the outputs could not be written ("" when they were): the exit status says failure.
+    output_error: str = ""
+    #: The event loop's longest stall seen, in seconds.
+    worst_loop_lag_s: float = 0.0
+    #: Points and failed steps of the mission (kept when the cloud itself is released).
+    points_ok: int = 0
+    steps_failed: int = 0
 
 
 def range_filter(config: Config) -> RangeFilter:
@@ -105,6 +116,8 @@ class Daemon:
         self.serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
         self.camera_worker = DeviceWorker("camera", inline=inline, timeout_s=15.0)
         self.urg_worker = DeviceWorker("urg", inline=inline, timeout_s=2.0)
+        #: Every bus worker: the watchdog watches them all, shutdown stops them all.
+        self.workers = (self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker)
         enc = config.encoders
         self.pose = PoseService(
             robot.left_encoder,
@@ -183,6 +196,12 @@ class Daemon:
         #: Set once the compass is calibrated (or needs no calibration): before that the
         #: heading can be tens of degrees off, and scans put into the map would stay there.
         self.heading_trusted = asyncio.Event()
+        #: The longest the event loop was away, in seconds (the loop-lag monitor).
+        self.worst_loop_lag_s = 0.0
+        #: Set once a finished mission's cloud is written and let go (idle until stopped).
+        self._released = False
+        #: Set when the mission has ended (done, failed or cancelled).
+        self.mission_done = asyncio.Event()
 
     def _start_recording(self, loop: asyncio.AbstractEventLoop) -> None:
         """Open the recording and hand it to every service that reads a device."""
@@ -228,10 +247,13 @@ class Daemon:
         # A step measured again (after a LIDAR outage) replaces its failed first try.
         key = (point.station, point.step)
         if key in self._index:
+            replaced = self.result.points[self._index[key]]
+            self._count(replaced, -1)
             self.result.points[self._index[key]] = point
         else:
             self._index[key] = len(self.result.points)
             self.result.points.append(point)
+        self._count(point, +1)
         if point.failed:
             log.warning(
                 "step failed station=%d step=%d pan=%g tilt=%g reason=%s",
@@ -248,6 +270,12 @@ class Daemon:
         if len(self._batch) >= 20 or point.stamp_ns - self._last_flush_ns >= 10_000_000:
             self._flush_batch()
 
+    def _count(self, point: SweepPoint, sign: int) -> None:
+        if point.ok:
+            self.result.points_ok += sign
+        else:
+            self.result.steps_failed += sign
+
     def _flush_batch(self) -> None:
         if self.stream is not None and self._batch:
             colours = distance_colours([p.range_m for p in self._batch], COLOUR_RANGE_M)
@@ -259,33 +287,87 @@ class Daemon:
 
     # ---------------------------------------------------------------- outputs
 
-    def write_outputs(self) -> list[str]:
-        """The cloud, the path and the pictures, each replaced atomically."""
-        path = [
-            (pose.stamp_ns / 1e9, pose.x_m, pose.y_m, pose.yaw_rad)
-            for pose in self.pose.history.all()[::5]
-        ]
+    def _output_job(self) -> Callable[[], list[str]]:
+        """On the loop: a snapshot of what the outputs are made of. The job it returns writes
+        them (cloud, path, pictures, map; each replaced atomically) from any thread."""
+        points = list(self.result.points)
+        path = self.pose.history.path()
         self.result.path = path
-        written = write_session(
-            self.out_dir,
-            self.result.points,
-            path,
-            self.gps.anchor,
-            [(x, y) for x, y, _, _ in self.result.station_poses],
-            COLOUR_RANGE_M,
-        )
+        anchor = self.gps.anchor
+        stations = [(x, y) for x, y, _, _ in self.result.station_poses]
         mapper = self.urg_map.mapper or self.station_map.mapper
-        if mapper is not None:
-            written += [f.name for f in write_map(self.out_dir, mapper.grid, mapper.trajectory)]
+        grid = mapper.grid.snapshot() if mapper is not None else None
+        trajectory = mapper.trajectory.rows() if mapper is not None else []
+        out_dir = self.out_dir
+
+        def job() -> list[str]:
+            written = write_session(out_dir, points, path, anchor, stations, COLOUR_RANGE_M)
+            if grid is not None:
+                written += [f.name for f in write_map(out_dir, grid, trajectory)]
+            return written
+
+        return job
+
+    async def write_outputs(self) -> list[str]:
+        """Write the outputs off the event loop. A failure (the directory gone, the card
+        read-only or full) is logged with the path and errno and kept in
+        ``result.output_error``; the daemon goes on."""
+        if self._released:
+            return self.result.outputs
+        job = self._output_job()
+        try:
+            written = await off_loop(job)
+        except OSError as exc:
+            self.result.output_error = (
+                f"{exc.strerror or exc} (errno {exc.errno}) path={exc.filename or self.out_dir}"
+            )
+            log.error(
+                "outputs not written dir=%s error=%s errno=%s path=%s",
+                self.out_dir,
+                exc.strerror or exc,
+                exc.errno,
+                exc.filename or self.out_dir,
+            )
+            return []
+        self.result.output_error = ""
         self.result.outputs = written
-        good = sum(p.ok for p in self.result.points)
         log.info(
             "outputs written dir=%s points=%d failed=%d",
             self.out_dir,
-            good,
-            len(self.result.points) - good,
+            self.result.points_ok,
+            self.result.steps_failed,
         )
         return written
+
+    @property
+    def loop_lag_s(self) -> float:
+        """The event loop's longest stall so far, in seconds."""
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return self.worst_loop_lag_s
+        return max(self.worst_loop_lag_s, float(getattr(loop, "longest_stall_s", 0.0)))
+
+    def _release_cloud(self) -> None:
+        """The mission is done and written: let its points go (the counts stay)."""
+        self._released = True
+        self.result.points = []
+        self._index.clear()
+
+    async def _watch_loop(self) -> None:
+        """The loop-lag monitor: a probe that should wake after LAG_PROBE_S wakes late by as
+        long as something held the loop. (The simulator's loop measures its own passes
+        instead, see :attr:`loop_lag_s`: a probe task would reorder a simulated run.)"""
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(LAG_PROBE_S)
+            now = time.monotonic()
+            lag = max(0.0, now - last - LAG_PROBE_S)
+            last = now
+            if lag > self.worst_loop_lag_s:
+                self.worst_loop_lag_s = lag
+            if lag > LAG_LOG_S:
+                log.warning("event loop stalled lag_ms=%.0f", lag * 1e3)
 
     # ---------------------------------------------------------------- services
 
@@ -299,9 +381,10 @@ class Daemon:
                 pose = self.pose.history.latest()
                 if pose is not None:
                     stream.publish_pose(pose)
-                for fix in self.gps.fixes[self._fixes_published :]:
+                for fix in self.gps.fixes_since(self._fixes_published):
                     stream.publish_fix(fix, int(now * 1e9))
-                self._fixes_published = len(self.gps.fixes)
+                self._fixes_published = self.gps.fix_count
+                stream.publish_logs()
                 if now >= next_camera and self.gate.latest_frame is not None:
                     frame: Any = self.gate.latest_frame
                     boxes = self.gate.gate.last_boxes if self.gate.gate else ()
@@ -321,17 +404,13 @@ class Daemon:
             f"{health}station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
             f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
             f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']} ({s['i2c_error_percent']:.1f} %), "
-            f"recording {s['recording']}, viewers {s['viewers']}"
+            f"recording {s['recording']}, viewers {s['viewers']}, loop lag max {s['worst_loop_lag_ms']:.0f} ms"
         )
 
     def making_progress(self, period_s: float) -> bool:
         """For the watchdog: the loop runs, and no bus worker is stuck in one call."""
         now = time.monotonic()
-        stuck = [
-            w.name
-            for w in (self.i2c, self.serial, self.camera_worker, self.urg_worker)
-            if w.stuck_for(now) > 2 * period_s
-        ]
+        stuck = [w.name for w in self.workers if w.stuck_for(now) > 2 * period_s]
         if stuck:
             log.error("watchdog withheld: worker stuck workers=%s", ",".join(stuck))
         return not stuck
@@ -356,8 +435,8 @@ class Daemon:
             "station": self.sweeper.station,
             "steps_done": done,
             "steps_total": total,
-            "points": sum(p.ok for p in self.result.points),
-            "steps_failed": sum(not p.ok for p in self.result.points),
+            "points": self.result.points_ok,
+            "steps_failed": self.result.steps_failed,
             "lidar": self.sweeper.stats.health,
             "motion_gate": gate.state.value if gate else "off",
             "pauses": len(gate.pauses) if gate else 0,
@@ -373,6 +452,7 @@ class Daemon:
             "health": (
                 "degraded" if self.sweeper.stats.health != "ok" or self.recorder.error else "ok"
             ),
+            "worst_loop_lag_ms": round(self.loop_lag_s * 1e3, 1),
         }
 
     def _map_station(
@@ -501,7 +581,7 @@ class Daemon:
                 sum(p.ok for p in points),
                 sum(not p.ok for p in points),
             )
-            self.write_outputs()
+            await self.write_outputs()
 
     async def run(
         self,
@@ -523,9 +603,20 @@ class Daemon:
         self._start_recording(loop)
         if self.stream_enabled:
             from services.stream import LiveStream
+            from services.stream_gate import ViewerLimits
 
             s = self.config.stream
-            self.stream = LiveStream(s.host, s.port, allow_remote=s.allow_remote)
+            self.stream = LiveStream(
+                s.host,
+                s.port,
+                allow_remote=s.allow_remote,
+                limits=ViewerLimits(
+                    max_viewers=s.max_viewers,
+                    max_inbound_bytes=s.max_inbound_kb * 1024,
+                    stalled_after_s=s.stalled_viewer_s,
+                ),
+                backlog_messages=s.backlog_messages,
+            )
             self.result.stream_port = self.stream.port
         try:
             async with asyncio.TaskGroup() as group:
@@ -537,17 +628,23 @@ class Daemon:
                     group.create_task(self._urg_mapping(), name="urg"),
                     group.create_task(self._publish(), name="publish"),
                 ]
+                if not hasattr(loop, "longest_stall_s"):
+                    tasks.append(group.create_task(self._watch_loop(), name="loop-lag"))
                 tasks += [group.create_task(coro, name=name) for name, coro in (background or [])]
                 notifier = Notifier()
                 tasks.append(group.create_task(self._supervise(notifier), name="supervise"))
                 # Configuration read, devices open (or known missing), stream listening.
                 notifier.ready(self.status_line())
                 mission = group.create_task(self._mission(), name="mission")
+                mission.add_done_callback(lambda _: self.mission_done.set())
                 stopper = group.create_task(stop.wait(), name="stop")
                 done, _ = await asyncio.wait(
                     {mission, stopper}, return_when=asyncio.FIRST_COMPLETED
                 )
                 if mission in done and not once and mission.exception() is None:
+                    await self.write_outputs()
+                    if not self.result.output_error:
+                        self._release_cloud()
                     log.info("mission complete: idle, streaming until stopped")
                     await stopper
                 for task in [*tasks, mission, stopper]:
@@ -560,23 +657,28 @@ class Daemon:
             Notifier().stopping()
             for sig in installed:
                 loop.remove_signal_handler(sig)
-            self.guard.stop()
-            for servo in (self.robot.pan, self.robot.tilt):
-                if servo is not None:
-                    with contextlib.suppress(Exception):
-                        servo.release()
-            self._flush_batch()
-            self.write_outputs()
-            self.recorder.close()
-            if self.stream is not None:
-                self.stream.close()
-            for worker in (self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker):
-                worker.close()
+            try:
+                self.guard.stop()
+                for servo in (self.robot.pan, self.robot.tilt):
+                    if servo is not None:
+                        with contextlib.suppress(Exception):
+                            servo.release()
+                self._flush_batch()
+                await self.write_outputs()
+            finally:
+                # Whatever failed above, the recording gets its footer, the stream lets its
+                # viewers go, and every worker stops before the CLI closes its device.
+                self.recorder.close()
+                if self.stream is not None:
+                    self.stream.close()
+                for worker in self.workers:
+                    worker.close()
         gate = self.gate.gate
         self.result.pauses = list(gate.pauses) if gate else []
         self.result.anchor, self.result.anchor_source = self.gps.anchor, self.gps.anchor_source
         self.result.sim_time_s = loop.time() - start_sim
         self.result.wall_time_s = time.monotonic() - self._started_wall
+        self.result.worst_loop_lag_s = self.loop_lag_s
         stats = self.sweeper.stats
         # Not dataclasses.asdict: it rebuilds a Counter from (key, value) pairs as keys.
         self.result.stats = {

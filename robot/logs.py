@@ -25,6 +25,7 @@ import re
 import sys
 import threading
 import time
+from collections import OrderedDict
 from typing import IO, Literal
 
 #: logging level -> syslog priority (sd-daemon(3)).
@@ -104,38 +105,69 @@ def _typed(value: str) -> object:
 
 
 class RateLimitFilter(logging.Filter):
-    """Lets the first of identical WARNING-or-worse records through, counts the rest.
+    """Lets the first of alike records through per interval, counts the rest.
 
-    Identical means same logger, level and rendered message. After ``interval_s`` the next
-    identical record passes again carrying ``repeated=N``: how many were held back.
+    Alike: same logger and level, and for robotd's own loggers the same message template
+    with the same words, numbers aside (``step failed station=1 ...`` and ``station=2`` are
+    alike; ``reason=no return`` and ``reason=bus error`` are not). Third-party loggers (the
+    stream's SDK logs one line per dropped message and per bad request) are folded per
+    logger and level, at every level. After ``interval_s`` the next alike record passes
+    again carrying ``repeated=N``: how many were held back.
+
+    O(1) per record: the keys live in a bounded LRU (``max_keys``); a key pushed out loses
+    its count, never its first line.
     """
 
-    def __init__(self, interval_s: float = 10.0) -> None:
+    def __init__(self, interval_s: float = 10.0, max_keys: int = 1024) -> None:
         super().__init__()
         self.interval_s = interval_s
-        self._seen: dict[tuple[str, int, str], tuple[float, int]] = {}
+        self.max_keys = max_keys
+        self._seen: OrderedDict[tuple[object, ...], list[float | int]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def filter(self, record: logging.LogRecord) -> bool:
+    @staticmethod
+    def key(record: logging.LogRecord) -> tuple[object, ...] | None:
+        """What alike records share, or None for a record never held back."""
+        own = record.name == "robotd" or record.name.startswith("robotd.")
+        if not own:
+            return (record.name, record.levelno)
         if record.levelno < logging.WARNING:
+            return None
+        template = record.msg if isinstance(record.msg, str) else repr(record.msg)
+        args = record.args if isinstance(record.args, tuple) else ()
+        words = tuple(
+            _DIGITS.sub("#", a) if isinstance(a, str) else None
+            for a in args
+            if not isinstance(a, int | float)
+        )
+        return (record.name, record.levelno, _DIGITS.sub("#", template), words)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        key = self.key(record)
+        if key is None:
             return True
-        key = (record.name, record.levelno, record.getMessage())
         now = record.created
         with self._lock:
-            if len(self._seen) > 1000:  # many distinct messages: forget the old ones
-                self._seen = {k: v for k, v in self._seen.items() if now - v[0] < self.interval_s}
-            first, held = self._seen.get(key, (None, 0))
-            if first is None:
-                self._seen[key] = (now, 0)
+            entry = self._seen.get(key)
+            if entry is None:
+                self._seen[key] = [now, 0]
+                if len(self._seen) > self.max_keys:
+                    self._seen.popitem(last=False)
                 return True
-            if now - first < self.interval_s:
-                self._seen[key] = (first, held + 1)
+            self._seen.move_to_end(key)
+            if now - float(entry[0]) < self.interval_s:
+                entry[1] = int(entry[1]) + 1
                 return False
-            self._seen[key] = (now, 0)
+            held = int(entry[1])
+            entry[0], entry[1] = now, 0
         if held:
             record.msg = f"{record.getMessage()} repeated={held}"
             record.args = None
         return True
+
+
+#: Runs of digits (and hex ids such as 0x62 or a client's port) fold to one symbol.
+_DIGITS = re.compile(r"(0x)?[0-9a-fA-F]*[0-9][0-9a-fA-F]*")
 
 
 def setup_logging(

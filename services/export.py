@@ -43,11 +43,32 @@ PLY_RECORD = np.dtype(
 )
 
 
+def _process_umask() -> int:
+    """The process's umask, read without changing it where Linux says it (os.umask can
+    only be read by setting it, which races with threads that create files)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: Outputs get the mode any new file of this process gets (0644 under the usual umask 022),
+#: like the recordings; mkstemp alone would make them 0600, unreadable to another account.
+OUTPUT_MODE = 0o666 & ~_process_umask()
+
+
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new, never half."""
+    """Write ``data`` to ``path`` so that readers see the old file or the new, never half.
+    The file gets :data:`OUTPUT_MODE`."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, OUTPUT_MODE)
         with os.fdopen(fd, "wb") as out:
             out.write(data)
             out.flush()

@@ -13,6 +13,7 @@ watchdog uses to tell a working daemon from one whose I2C worker hangs.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import queue
 import threading
 import time
@@ -57,14 +58,16 @@ class DeviceWorker:
             self.call_started_s = time.monotonic()
             self.busy = True
             try:
-                result = fn(*args)
+                result: Any = fn(*args)
+                error: BaseException | None = None
             except BaseException as exc:  # handed to the awaiting task, whatever it is
-                loop.call_soon_threadsafe(_settle, future, None, exc)
-            else:
-                loop.call_soon_threadsafe(_settle, future, result, None)
+                result, error = None, exc
             finally:
                 self.busy = False
                 self.last_progress_s = time.monotonic()
+            # The loop may be gone (shutdown while this call ran): nobody waits any more.
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(_settle, future, result, error)
 
     def stuck_for(self, now: float | None = None) -> float:
         """How long the current call has been running (0 when idle)."""
@@ -95,9 +98,25 @@ class DeviceWorker:
                 part=self.name,
             ) from None
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Stop the thread after its current call; waits up to ``timeout_s`` for it, so the
+        device can be closed after this without pulling it from under a running call (a
+        wedged call is left to the process's exit: the thread is a daemon)."""
         if self._thread is not None:
-            self._queue.put(None)  # a wedged call never reads it: the thread is a daemon
+            self._queue.put(None)
+            if self._thread is not threading.current_thread():
+                self._thread.join(timeout_s)
+
+
+async def off_loop(fn: Callable[..., _T], *args: Any) -> _T:
+    """``fn(*args)`` in a thread, awaited: for long pure work (writing outputs, rendering
+    pictures) that must not stall the loop. On a simulated clock (a loop with
+    ``hold_clock``, :mod:`robot.sim.clock`) simulated time stands still until it returns,
+    so the run stays deterministic."""
+    loop = asyncio.get_running_loop()
+    hold = getattr(loop, "hold_clock", None)
+    with hold() if hold is not None else contextlib.nullcontext():
+        return await asyncio.to_thread(fn, *args)
 
 
 def _settle(future: asyncio.Future[Any], result: Any, error: BaseException | None) -> None:
