@@ -92,3 +92,80 @@ def test_info_is_never_rate_limited(root_restored: None) -> None:
     for _ in range(5):
         logging.getLogger("robotd.sweep").info("step")
     assert len(out.getvalue().splitlines()) == 5
+
+
+def _record(
+    name: str, level: int, msg: str, *args: object, created: float = 0.0
+) -> logging.LogRecord:
+    record = logging.LogRecord(name, level, __file__, 1, msg, args, None)
+    record.created = created
+    return record
+
+
+def test_records_that_differ_only_in_numbers_fold_and_different_words_do_not() -> None:
+    from robot.logs import RateLimitFilter
+
+    limit = RateLimitFilter(interval_s=10.0)
+    w = logging.WARNING
+    passed = [
+        limit.filter(
+            _record("robotd.daemon", w, "step failed station=%d reason=%s", n, "no return")
+        )
+        for n in range(100)
+    ]
+    assert sum(passed) == 1  # one line for a hundred steps that failed alike
+    assert limit.filter(
+        _record("robotd.daemon", w, "step failed station=%d reason=%s", 1, "bus error")
+    )
+    # Numbers inside a rendered f-string message fold too (client ports, addresses, ids).
+    assert limit.filter(_record("robotd.stream", w, "viewer dropped peer=127.0.0.1:40001"))
+    assert not limit.filter(_record("robotd.stream", w, "viewer dropped peer=127.0.0.1:40002"))
+    later = _record(
+        "robotd.daemon", w, "step failed station=%d reason=%s", 7, "no return", created=11.0
+    )
+    assert limit.filter(later) and "repeated=99" in later.getMessage()
+
+
+def test_third_party_lines_fold_per_logger_at_every_level() -> None:
+    """The stream's SDK logs one INFO line per dropped message and one ERROR per bad
+    request, each with its own text: folded per logger and level."""
+    from robot.logs import RateLimitFilter
+
+    limit = RateLimitFilter(interval_s=10.0)
+    infos = [
+        limit.filter(
+            _record(
+                "foxglove.websocket.connected_client.send_lossy",
+                logging.INFO,
+                f"outbox for client 127.0.0.1:{p} full",
+            )
+        )
+        for p in range(1000)
+    ]
+    errors = [
+        limit.filter(
+            _record(
+                "foxglove.websocket.connected_client.poller",
+                logging.ERROR,
+                f"Invalid message: {'x' * (p % 50)}",
+            )
+        )
+        for p in range(1000)
+    ]
+    assert sum(infos) == 1 and sum(errors) == 1
+    assert limit.filter(_record("robotd.daemon", logging.INFO, "sweep start station=1"))
+    assert limit.filter(_record("robotd.daemon", logging.INFO, "sweep start station=1"))
+
+
+def test_the_rate_limit_keeps_a_bounded_store_for_any_number_of_distinct_lines() -> None:
+    from robot.logs import RateLimitFilter
+
+    limit = RateLimitFilter(interval_s=10.0, max_keys=64)
+    words = ["alpha", "bravo", "charlie", "delta", "echo", "golf", "hotel", "india"]
+    for n in range(20_000):  # distinct words, not numbers: each its own key
+        limit.filter(
+            _record(
+                "robotd.x", logging.WARNING, "%s %s %s", words[n % 8], words[(n // 8) % 8], str(n)
+            )
+        )
+        assert len(limit._seen) <= 64
