@@ -1,10 +1,10 @@
-"""Map the two real logs in ../shared/data and print time per scan and accuracy.
+"""Map the two real logs in tests/data and print time per scan and accuracy.
 
 * ``breezyslam_exp2.dat``: 641 URG-04LX scans (Paris Mines Tech), scan matching only, as
   BreezySLAM's demo runs it (its wheel odometry turns 79 degrees where the map turns about
   half); per-scan time of the whole update (match + ray update + Eq. 1), median and p95.
   BreezySLAM's C core takes about 5.8 ms per scan median on this log on this kind of machine
-  (../shared/reference/mapping.md, section 1.1).
+  (see docs in this repository).
 * ``intel-corrected.log.gz``: 910 scans with reference poses, started from the odometry;
   the relative pose error of each consecutive pair against the reference (translation and
   rotation, median and p95), next to the odometry's own error.
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,12 +31,12 @@ from services.mapping.grid import GridSettings  # noqa: E402
 from services.mapping.logs import detect, read_log  # noqa: E402
 from services.mapping.mapper import Mapper, relative  # noqa: E402
 
-DATA = Path(os.environ.get("ROBOTD_SHARED_DATA", ROOT.parent / "shared" / "data"))
+DATA = ROOT / "tests" / "data"
 
 
 def run_log(path: Path, *, odometry: bool, field: str, out: Path | None) -> dict[str, Any]:
     if not path.exists():
-        raise SystemExit(f"map_real: missing {path} (see ../shared/data/README.md)")
+        raise SystemExit(f"map_real: missing {path} (see tests/data/README.md)")
     info = detect(path)
     scans = list(read_log(path))
     start = scans[0].reference or (0.0, 0.0, 0.0)

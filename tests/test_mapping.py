@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,20 +16,15 @@ from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel
 from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
 from services.mapping.mapper import Mapper, Scan, compose, relative
 
-#: The project's shared recordings (../shared/data beside the checkout; ROBOTD_SHARED_DATA
-#: points elsewhere).
-DATA = Path(
-    os.environ.get(
-        "ROBOTD_SHARED_DATA", Path(__file__).resolve().parent.parent.parent / "shared" / "data"
-    )
-)
+#: The real recordings carried with the project (tests/data/README.md: origins, licences).
+DATA = Path(__file__).resolve().parent / "data"
 POSE = (1.6, 1.2, math.radians(15.0))
 
 
-def shared(name: str) -> Path:
+def data_file(name: str) -> Path:
     path = DATA / name
     if not path.exists():
-        pytest.fail(f"shared data file missing: {path} (see ../shared/data/README.md)")
+        pytest.fail(f"test data file missing: {path} (see tests/data/README.md)")
     return path
 
 
@@ -128,7 +122,7 @@ def test_pose_algebra_round_trips() -> None:
 
 
 def test_breezyslam_reader_on_exp2() -> None:
-    scans = list(read_breezyslam(shared("breezyslam_exp2.dat")))
+    scans = list(read_breezyslam(data_file("breezyslam_exp2.dat")))
     assert len(scans) == 641
     first = scans[0].scan
     assert len(first.ranges_m) == 682
@@ -146,7 +140,7 @@ def test_breezyslam_reader_on_exp2() -> None:
 
 
 def test_carmen_reader_on_intel() -> None:
-    scans = list(read_carmen(shared("intel-corrected.log.gz")))
+    scans = list(read_carmen(data_file("intel-corrected.log.gz")))
     assert len(scans) == 910
     assert all(len(s.scan.ranges_m) == 180 for s in scans)
     assert math.degrees(scans[0].scan.angles_rad[0]) == pytest.approx(-90.0)
