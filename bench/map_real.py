@@ -3,8 +3,7 @@
 * ``breezyslam_exp2.dat``: 641 URG-04LX scans (Paris Mines Tech), scan matching only, as
   BreezySLAM's demo runs it (its wheel odometry turns 79 degrees where the map turns about
   half); per-scan time of the whole update (match + ray update + Eq. 1), median and p95.
-  BreezySLAM's C core takes about 5.8 ms per scan median on this log on this kind of machine
-  (see docs in this repository).
+  BreezySLAM's C core takes about 5.8 ms per scan median on this log on this kind of machine.
 * ``intel-corrected.log.gz``: 910 scans with reference poses, started from the odometry;
   the relative pose error of each consecutive pair against the reference (translation and
   rotation, median and p95), next to the odometry's own error.

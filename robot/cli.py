@@ -8,36 +8,86 @@ on a typo). Expected failures print one line on stderr, never a traceback.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
+import importlib.metadata
 import logging
+import math
 import os
 import sys
-from collections.abc import Sequence
+import typing
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from robot.config import FAULTS, Config, ConfigError, load_config, to_toml
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
+#: Faults that act on what only the running daemon does (a wedge after 3 s of sweeping, the
+#: recording's disk): `robotd check` refuses them rather than show 13 OK.
+RUN_ONLY_FAULTS = ("i2c.wedged", "recording.disk_full")
 log = logging.getLogger("robotd")
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="robotd",
-        description="Daemon of a Raspberry Pi mapping robot. Without --config it runs the emulated robot.",
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (usage errors are exit 2, like a bad configuration)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(EXIT_CONFIG, f"{self.prog}: {message} (see {self.prog.split()[0]} --help)\n")
+
+
+def _number(lo: float, hi: float, kind: type = float) -> Callable[[str], Any]:
+    """An argparse type: a finite number in [lo, hi]."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"expected {lo:g}..{hi:g}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("robotd")
+    except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
+        return "unknown"
+
+
+def _global_options(parser: argparse.ArgumentParser, *, top: bool) -> None:
+    """--config, --log-level, --log-format: accepted before the subcommand or after it (on a
+    subcommand the defaults are suppressed, so a value given before is kept)."""
+    default: Any = (lambda value: value) if top else (lambda value: argparse.SUPPRESS)
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=default(None),
+        help="TOML configuration (default: built-in, emulated robot)",
     )
     parser.add_argument(
-        "--config", metavar="FILE", help="TOML configuration (default: built-in, emulated robot)"
-    )
-    parser.add_argument(
-        "--log-level", default="info", choices=["debug", "info", "warning", "error"]
+        "--log-level", default=default("info"), choices=["debug", "info", "warning", "error"]
     )
     parser.add_argument(
         "--log-format",
-        default="auto",
+        default=default("auto"),
         choices=["auto", "plain", "journal", "json"],
         help="auto: journal priorities under systemd, plain otherwise",
     )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="robotd",
+        description="Daemon of a Raspberry Pi mapping robot. Without --config it runs the emulated robot.",
+    )
+    parser.add_argument("--version", action="version", version=f"robotd {_version()}")
+    _global_options(parser, top=True)
+    commands = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
 
     check = commands.add_parser(
         "check", help="probe every part and print a table of OK/FAIL with hints"
@@ -77,7 +127,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--seed",
-        type=int,
+        type=_number(0, 2**31 - 1, int),
         default=0,
         help="noise seed; the same seed gives the same cloud, bit for bit",
     )
@@ -88,43 +138,71 @@ def _parser() -> argparse.ArgumentParser:
         "map", help="map a recorded 2D lidar log: map.pgm + map.yaml, map.png, trajectory.csv"
     )
     mapper.add_argument("log", help="BreezySLAM .dat or CARMEN .log / .log.gz")
-    mapper.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+    mapper.add_argument("--out", metavar="DIR", help=_OUT_HELP)
     mapper.add_argument(
         "--no-odometry", action="store_true", help="ignore the log's odometry (scan matching only)"
     )
     mapper.add_argument(
-        "--resolution", type=float, default=0.04, help="cell size in metres (default 0.04)"
+        "--resolution",
+        type=_number(0.005, 1.0),
+        default=0.04,
+        help="cell size in metres, 0.005..1 (default 0.04)",
     )
 
     replay = commands.add_parser(
         "replay", help="run the services on a recording's raw readings and write the outputs"
     )
     replay.add_argument("recording", help="an .mcap file from the state directory's recordings/")
-    replay.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+    replay.add_argument("--out", metavar="DIR", help=_OUT_HELP)
     export = commands.add_parser(
         "export", help="a recording (.mcap) or a session directory to PLY, PCD and PGM+YAML"
     )
     export.add_argument("source", help="an .mcap recording or a session directory")
-    export.add_argument("--out", metavar="DIR", default=".", help="output directory (default .)")
+    export.add_argument("--out", metavar="DIR", help=_OUT_HELP)
 
     config = commands.add_parser("config", help="show or validate configuration")
-    config_commands = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
-    config_commands.add_parser("show", help="print the effective configuration as TOML")
+    config_commands = config.add_subparsers(
+        dest="config_command", required=True, metavar="ACTION", parser_class=_Parser
+    )
+    config_show = config_commands.add_parser(
+        "show", help="print the effective configuration as TOML"
+    )
     config_check = config_commands.add_parser("check", help="validate a configuration file")
     config_check.add_argument("file")
 
     calibrate = commands.add_parser("calibrate", help="calibrate a sensor")
-    calibrate_commands = calibrate.add_subparsers(dest="part", required=True, metavar="PART")
+    calibrate_commands = calibrate.add_subparsers(
+        dest="part", required=True, metavar="PART", parser_class=_Parser
+    )
     compass = calibrate_commands.add_parser(
         "compass", help="spin in place, fit hard/soft iron, store it"
     )
     compass.add_argument(
-        "--turns", type=float, default=1.25, help="full turns to make (default 1.25)"
+        "--turns",
+        type=_number(0.5, 10.0),
+        default=1.25,
+        help="full turns to make, 0.5..10 (default 1.25)",
     )
     compass.add_argument(
-        "--speed", type=float, default=0.4, help="motor PWM fraction while turning (default 0.4)"
+        "--speed",
+        type=_number(0.05, 1.0),
+        default=0.4,
+        help="motor PWM fraction while turning, 0.05..1 (default 0.4)",
     )
+    for sub in (check, run, sim, mapper, replay, export, config_show, config_check, compass):
+        _global_options(sub, top=False)
     return parser
+
+
+_OUT_HELP = "output directory (default: a new ./robotd-out/<command>-<time>/)"
+
+
+def _out_dir(args: argparse.Namespace) -> Path:
+    """--out, or a new timestamped directory under ./robotd-out/ (never into . itself)."""
+    if args.out:
+        return Path(args.out)
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("robotd-out") / f"{args.command}-{stamp}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -146,6 +224,14 @@ def _load(args: argparse.Namespace) -> Config:
     if getattr(args, "fault", None):
         overrides["emulation"] = {"faults": list(args.fault)}
     config = load_config(args.config, overrides=overrides)
+    if args.command == "check":
+        idle = [f for f in config.emulation.faults if f in RUN_ONLY_FAULTS]
+        if idle:
+            raise ConfigError(
+                args.config or "<built-in default>",
+                "emulation.faults",
+                f"{', '.join(idle)} act only in run and sim (check makes no such calls)",
+            )
     if config.emulation.faults and not config.emulated:
         raise ConfigError(
             args.config or "<built-in default>",
@@ -158,7 +244,6 @@ def _load(args: argparse.Namespace) -> Config:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "map":
         import json
-        from pathlib import Path
 
         from robot.maplog import map_log, progress_stream
         from services.mapping.logs import LogFormatError
@@ -166,12 +251,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         try:
             summary = map_log(
                 Path(args.log),
-                Path(args.out),
+                _out_dir(args),
                 odometry=not args.no_odometry,
                 resolution_m=args.resolution,
                 progress=progress_stream(),
             )
-        except (LogFormatError, FileNotFoundError, ValueError) as exc:
+        except (LogFormatError, OSError, EOFError, ValueError) as exc:
+            # OSError: unreadable or not gzip; EOFError: a .gz cut short.
             print(f"robotd: map: {exc}", file=sys.stderr)
             return EXIT_CONFIG
         print(json.dumps(summary))
@@ -187,8 +273,6 @@ def _dispatch(args: argparse.Namespace) -> int:
         return EXIT_OK
     config = _load(args)
     if args.command == "sim":
-        from pathlib import Path
-
         from robot.sim.run import run_sim
 
         summary = run_sim(
@@ -249,16 +333,15 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 def _replay(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
     from robot.replay import ReplayError, export, replay
 
     try:
         if args.command == "replay":
-            summary = replay(Path(args.recording), Path(args.out))
+            summary = replay(Path(args.recording), _out_dir(args))
         else:
-            summary = export(Path(args.source), Path(args.out))
-    except (ReplayError, FileNotFoundError) as exc:
+            summary = export(Path(args.source), _out_dir(args))
+    except (ReplayError, OSError) as exc:
         print(f"robotd: {args.command}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     print(json.dumps(summary))
@@ -268,7 +351,6 @@ def _replay(args: argparse.Namespace) -> int:
 def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:
     import asyncio
     import datetime as dt
-    from pathlib import Path
 
     from robot.daemon import Daemon
     from robot.hardware import state_directory

@@ -195,7 +195,10 @@ def export(source: Path, out_dir: Path) -> dict[str, Any]:
         ply = source / "cloud.ply"
         if not ply.exists():
             raise FileNotFoundError(f"{source}: no cloud.ply (not a robotd session directory)")
-        cloud = read_ply(ply.read_bytes())
+        try:
+            cloud = read_ply(ply.read_bytes())
+        except (ValueError, LookupError, TypeError) as exc:
+            raise ReplayError(f"{ply}: not a readable PLY cloud: {exc}") from None
         xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=-1).astype(np.float64)
         rgb = np.stack([cloud["red"], cloud["green"], cloud["blue"]], axis=-1)
         out_dir.mkdir(parents=True, exist_ok=True)

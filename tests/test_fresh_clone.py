@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +15,10 @@ def test_a_fresh_clone_with_nothing_beside_it_passes_the_tests_that_read_data(
     tmp_path: Path,
 ) -> None:
     clone = tmp_path / "robotd"  # no ../shared beside it
+    git = shutil.which("git")
+    assert git is not None, "git is needed to clone the repository"
     subprocess.run(
-        ["git", "clone", "--quiet", "--no-hardlinks", str(ROOT), str(clone)],
+        [git, "clone", "--quiet", "--no-hardlinks", str(ROOT), str(clone)],
         check=True,
         timeout=120,
     )

@@ -72,6 +72,8 @@ def detect(path: Path) -> LogInfo:
 def read_log(path: Path) -> Iterator[LoggedScan]:
     """Scans of a BreezySLAM or CARMEN log, in file order."""
     info = detect(path)
+    if path.exists() and not path.is_file():  # a FIFO would block, a directory cannot be read
+        raise LogFormatError(f"{path}: not a regular file")
     if info.kind == "carmen":
         return read_carmen(path)
     return read_breezyslam(path)
@@ -163,7 +165,7 @@ def read_carmen(path: Path, *, max_range_m: float = 40.0) -> Iterator[LoggedScan
                 time_s = float(tokens[8 + n]) if len(tokens) > 8 + n else 0.0
                 scan = Scan(ranges, angles, time_s, 0.02, max_range_m)
                 yield LoggedScan(scan, increment, (x, y, th))
-        except (ValueError, IndexError) as error:
+        except (ValueError, IndexError, ArithmeticError) as error:
             if isinstance(error, LogFormatError):
                 raise
             raise LogFormatError(f"{path}:{number}: bad {kind} line: {error}") from None
