@@ -105,6 +105,7 @@ def sim_soak(hours: float, sample_every_s: float = 300.0) -> dict[str, Any]:
             sample["sim_s"] = loop.time() - start
             sample["wall_s"] = time.monotonic() - wall0
             sample["loop_lag_ms"] = daemon.loop_lag_s * 1e3
+            holder["lag_where"] = getattr(loop, "longest_stall_what", "")
             sample["viewer_messages"] = float(counts["messages"])
             samples.append(sample)
             print(
@@ -134,6 +135,7 @@ def sim_soak(hours: float, sample_every_s: float = 300.0) -> dict[str, Any]:
         "fds_slope_per_h": slope_per_hour(samples, "fds", "sim_s"),
         "threads_slope_per_h": slope_per_hour(samples, "threads", "sim_s"),
         "worst_loop_lag_ms": max(s["loop_lag_ms"] for s in samples),
+        "worst_loop_lag_where": holder.get("lag_where", ""),
         "viewer_messages": counts["messages"],
         "wall_s": round(time.monotonic() - wall0, 1),
         "mission_points": holder["daemon"].result.points_ok,

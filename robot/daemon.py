@@ -53,6 +53,8 @@ HEADING_SETTLE_S = 1.5
 #: How often the loop-lag monitor looks, and the stall it logs.
 LAG_PROBE_S = 0.05
 LAG_LOG_S = 0.1
+#: A bus worker in one call for longer than this is reported stuck in STATUS.
+STUCK_AFTER_S = 2.0
 
 
 @dataclass
@@ -400,6 +402,9 @@ class Daemon:
         s = self.status()
         rate = s["points"] / max(1e-9, time.monotonic() - self._started_wall)
         health = "DEGRADED: " if s["health"] != "ok" else ""
+        if s["stuck"]:
+            # A wedged bus first: the counters below stop moving and would read as all well.
+            health += ", ".join(f"{name} bus stuck" for name in s["stuck"]) + ", "
         return (
             f"{health}station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
             f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
@@ -429,6 +434,8 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         done, total = self.sweeper.progress
+        now = time.monotonic()
+        stuck = [w.name for w in self.workers if w.stuck_for(now) > STUCK_AFTER_S]
         errors = sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0
         gate = self.gate.gate
         return {
@@ -449,8 +456,11 @@ class Daemon:
             "recording": (
                 "off" if not self.config.recording.enabled else (self.recorder.error or "ok")
             ),
+            "stuck": stuck,
             "health": (
-                "degraded" if self.sweeper.stats.health != "ok" or self.recorder.error else "ok"
+                "degraded"
+                if self.sweeper.stats.health != "ok" or self.recorder.error or stuck
+                else "ok"
             ),
             "worst_loop_lag_ms": round(self.loop_lag_s * 1e3, 1),
         }

@@ -34,13 +34,20 @@ log = logging.getLogger("robotd.hardware")
 
 
 def state_directory(config: Config) -> Path:
-    """Where calibration and recordings live (see ``[robot] state_dir``)."""
+    """Where calibration and recordings live (see ``[robot] state_dir``).
+
+    Unless ``state_dir`` names one, the emulated robot keeps its own ``emulated/``
+    subdirectory: its compass calibration (the emulator's offsets) must never be the one a
+    real robot's ``run`` later loads from the same place.
+    """
     if config.robot.state_dir:
         return Path(config.robot.state_dir).expanduser()
     if os.environ.get("STATE_DIRECTORY"):
-        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
-    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(base) / "robotd"
+        base = Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    else:
+        home = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+        base = Path(home) / "robotd"
+    return base / "emulated" if config.emulated else base
 
 
 def calibration_path(config: Config) -> Path:

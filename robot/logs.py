@@ -170,6 +170,21 @@ class RateLimitFilter(logging.Filter):
 _DIGITS = re.compile(r"(0x)?[0-9a-fA-F]*[0-9][0-9a-fA-F]*")
 
 
+def is_journal(stream: IO[str]) -> bool:
+    """Whether ``stream`` is the journal: ``$JOURNAL_STREAM`` holds the device and inode of
+    what systemd connected, and it is ours only if the stream is still that (a child with
+    stderr redirected inherits the variable; systemd.exec(5) says to compare)."""
+    value = os.environ.get("JOURNAL_STREAM", "")
+    device, _, inode = value.partition(":")
+    if not (device.isdigit() and inode.isdigit()):
+        return False
+    try:
+        info = os.fstat(stream.fileno())
+    except (OSError, ValueError, AttributeError):  # a stream without a file (StringIO)
+        return False
+    return info.st_dev == int(device) and info.st_ino == int(inode)
+
+
 def setup_logging(
     level: str = "info",
     fmt: Literal["auto", "plain", "journal", "json"] = "auto",
@@ -178,16 +193,18 @@ def setup_logging(
 ) -> logging.Handler:
     """Install robotd's handler on the root logger; returns it.
 
-    ``fmt="auto"`` picks journal when ``$JOURNAL_STREAM`` is set, plain otherwise.
+    ``fmt="auto"`` picks journal when the stream is the journal (:func:`is_journal`),
+    plain otherwise.
     """
+    target = stream if stream is not None else sys.stderr
     if fmt == "auto":
-        fmt = "journal" if os.environ.get("JOURNAL_STREAM") else "plain"
+        fmt = "journal" if is_journal(target) else "plain"
     formatter: logging.Formatter = {
         "plain": PlainFormatter(),
         "journal": JournalFormatter(),
         "json": JsonFormatter(),
     }[fmt]
-    handler = logging.StreamHandler(stream if stream is not None else sys.stderr)
+    handler = logging.StreamHandler(target)
     handler.setFormatter(formatter)
     handler.addFilter(RateLimitFilter(rate_limit_s))
     root = logging.getLogger()

@@ -29,7 +29,9 @@ fi
 
 install -d -m 755 "$root/opt/robotd"
 if [ "${SKIP_VENV:-0}" != 1 ]; then
-    "$python" -m venv "$root/opt/robotd/venv"
+    # System site packages: Picamera2 and libcamera come from Raspberry Pi OS's apt
+    # (python3-picamera2), not from PyPI.
+    "$python" -m venv --system-site-packages "$root/opt/robotd/venv"
     "$root/opt/robotd/venv/bin/pip" install --quiet --upgrade pip
     "$root/opt/robotd/venv/bin/pip" install --quiet "$here[pi]"
 fi

@@ -135,3 +135,22 @@ def test_config_show_prints_toml(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert '[robot]\nhardware = "emulated"' in out
     assert "address = 0x62" in out
+
+
+def test_the_emulated_robot_keeps_its_state_apart_from_a_configured_robot(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`robotd calibrate compass` without --config must not store the emulator's offsets
+    where a later `--config ... run` on the real robot loads them."""
+    import dataclasses
+
+    from robot.config import RobotSection
+    from robot.hardware import calibration_path, state_directory
+
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
+    emulated = load_config(None)
+    real = dataclasses.replace(emulated, robot=RobotSection(hardware="pi"))
+    assert state_directory(real) == tmp_path / "robotd"
+    assert state_directory(emulated) == tmp_path / "robotd" / "emulated"
+    assert calibration_path(emulated) != calibration_path(real)

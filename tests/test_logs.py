@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import json
 import logging
+import os
+from pathlib import Path
 from collections.abc import Iterator
 
 import pytest
@@ -22,22 +24,37 @@ def root_restored() -> Iterator[None]:
 
 
 def test_journal_format_has_priority_prefix_and_no_timestamp(
-    monkeypatch: pytest.MonkeyPatch, root_restored: None
+    monkeypatch: pytest.MonkeyPatch, root_restored: None, tmp_path: Path
 ) -> None:
-    monkeypatch.setenv("JOURNAL_STREAM", "8:12345")
-    out = io.StringIO()
-    setup_logging("debug", "auto", out)
+    journal = (tmp_path / "journal").open("w+")  # what systemd connected: its dev:inode
+    info = os.fstat(journal.fileno())
+    monkeypatch.setenv("JOURNAL_STREAM", f"{info.st_dev}:{info.st_ino}")
+    setup_logging("debug", "auto", journal)
     log = logging.getLogger("robotd.lidar")
     log.warning("retry errno=%d attempt=%d", 121, 2)
     log.error("gone")
     log.info("ready points=%d", 3)
     log.debug("poll")
-    assert out.getvalue().splitlines() == [
+    journal.seek(0)
+    assert journal.read().splitlines() == [
         "<4>lidar: retry errno=121 attempt=2",
         "<3>lidar: gone",
         "<6>lidar: ready points=3",
         "<7>lidar: poll",
     ]
+
+
+def test_an_inherited_journal_stream_that_is_not_ours_gives_plain_lines(
+    monkeypatch: pytest.MonkeyPatch, root_restored: None, tmp_path: Path
+) -> None:
+    other = (tmp_path / "elsewhere").open("w+")
+    info = os.fstat(other.fileno())
+    monkeypatch.setenv("JOURNAL_STREAM", f"{info.st_dev}:{info.st_ino}")
+    mine = (tmp_path / "redirected").open("w+")  # stderr redirected by a parent
+    setup_logging("info", "auto", mine)
+    logging.getLogger("robotd.lidar").warning("retry")
+    mine.seek(0)
+    assert not mine.read().startswith("<")
 
 
 def test_plain_format_without_journal(monkeypatch: pytest.MonkeyPatch, root_restored: None) -> None:

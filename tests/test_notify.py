@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import configparser
 import os
+import re
 import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -136,6 +138,35 @@ def test_systemd_analyze_verify_is_clean_where_it_exists() -> None:
     assert not problems, done.stderr
 
 
+def test_the_unit_is_hardened_to_exposure_2_5_or_better_where_systemd_analyze_exists(
+    tmp_path: Path,
+) -> None:
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed here")
+    unit = tmp_path / "robotd.service"
+    # The venv path substituted, so that verify also checks the executable exists.
+    unit.write_text(
+        (ROOT / "systemd" / "robotd.service")
+        .read_text()
+        .replace("/opt/robotd/venv/bin/robotd", str(Path(sys.executable).parent / "robotd"))
+    )
+    done = subprocess.run(
+        [tool, "security", "--offline=yes", str(unit)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
+    )
+    match = re.search(r"Overall exposure level for robotd.service: ([0-9.]+)", done.stdout)
+    assert match, done.stdout[-2000:] + done.stderr[-2000:]
+    assert float(match.group(1)) <= 2.5, done.stdout[-4000:]
+    verified = subprocess.run(
+        [tool, "verify", str(unit)], capture_output=True, text=True, check=False, timeout=60
+    )
+    assert not verified.stderr.strip(), verified.stderr
+
+
 @pytest.mark.skipif(os.geteuid() != 0, reason="checks the refusal, which applies to root only")
 def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> None:
     config = tmp_path / "robotd.toml"
@@ -154,20 +185,26 @@ def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> Non
 
 def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: Path) -> None:
     pings: list[float] = []
+    statuses: list[str] = []
     config = '[stream]\nenabled = false\n[emulation]\nfaults = ["i2c.wedged"]\n'
     with daemon_under_systemd(tmp_path, config) as (process, server):
         start = time.monotonic()
         while time.monotonic() - start < 12:
             try:
-                if server.recv(4096) == b"WATCHDOG=1":
-                    pings.append(time.monotonic() - start)
+                message = server.recv(4096)
             except TimeoutError:
                 continue
+            if message == b"WATCHDOG=1":
+                pings.append(time.monotonic() - start)
+            elif message.startswith(b"STATUS="):
+                statuses.append(message.decode())
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=10)
     assert pings, "no watchdog pings before the wedge"
     # The bus wedges 3 s in; 2 watchdog periods (1 s) later the pings stop for good.
     assert pings[-1] < 8.0, pings
+    # And STATUS says so, rather than "lidar ok, i2c errors 0".
+    assert any(s.startswith("STATUS=DEGRADED: i2c bus stuck") for s in statuses), statuses[-3:]
     assert process.returncode == 0
 
 

@@ -58,6 +58,8 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         #: loop's worst stall, measured here rather than by a probe task of the daemon's,
         #: which would change the order of a simulated run's callbacks.
         self.longest_stall_s = 0.0
+        #: What that callback was (a task's name and where its coroutine stood).
+        self.longest_stall_what = ""
 
     def time(self) -> float:
         return self._now
@@ -89,6 +91,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             held = time.perf_counter() - started
             if held > self.longest_stall_s:
                 self.longest_stall_s = held
+                self.longest_stall_what = _describe(callback)
 
     @contextlib.contextmanager
     def hold_clock(self) -> Iterator[None]:
@@ -118,3 +121,16 @@ class VirtualTiming(ManualTiming):
 
     def sleep(self, seconds: float) -> None:
         self.loop.advance(seconds)
+
+
+def _describe(callback: Callable[..., object]) -> str:
+    """A task step as its task's name and the line its coroutine stopped at; else the
+    callback's own name."""
+    task = getattr(callback, "__self__", None)
+    if isinstance(task, asyncio.Task):
+        frame = task.get_coro().cr_frame  # type: ignore[union-attr]
+        where = (
+            f" at {frame.f_code.co_filename.rsplit('/', 1)[-1]}:{frame.f_lineno}" if frame else ""
+        )
+        return f"task {task.get_name()}{where}"
+    return getattr(callback, "__qualname__", repr(callback))

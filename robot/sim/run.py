@@ -180,6 +180,7 @@ def run_sim(
     summary = summarise(
         chosen, sim, daemon, result, seed=seed, short=short, wall_s=time.monotonic() - wall_start
     )
+    summary["worst_loop_lag_where"] = getattr(loop, "longest_stall_what", "")
     summary["occupancy_map"] = map_agreement(chosen, sim, daemon)
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     log.info(
