@@ -37,7 +37,7 @@ from services.filters import make_filter
 from services.geometry import world_point
 from services.messages import SweepPoint
 from services.stream import LiveStream
-from services.viewer import view
+from tests.viewer import view
 
 LIDAR_MAX_HZ = 500.0
 LIDAR_TYPICAL_HZ = 270.0

@@ -65,7 +65,7 @@ def slope_per_hour(samples: list[dict[str, float]], key: str, clock: str) -> flo
 
 
 def _viewer(port: int, stop: threading.Event, counts: dict[str, int]) -> None:
-    from services.viewer import view
+    from tests.viewer import view
 
     def on_message(_t: int, payload: bytes, _channel: dict[str, Any]) -> None:
         counts["messages"] += 1

@@ -19,7 +19,7 @@ from robot.daemon import Daemon
 from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
 from services.export import read_ply
-from services.viewer import protobuf_decoder, view
+from tests.viewer import protobuf_decoder, view
 from tests.helpers import robotd
 
 ROOT = Path(__file__).resolve().parents[1]
