@@ -361,7 +361,15 @@ def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:
         else state_directory(config) / f"session-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
     )
     daemon = Daemon(config, robot, out)
-    result = asyncio.run(daemon.run(once=args.once))
+    background = []
+    if sys.stderr.isatty():  # under systemd STATUS= says the same; by hand, a line
+        from robot.progress import Progress
+
+        progress = Progress(daemon, len(config.sweep.stations))
+        background.append(("progress", progress.run()))
+    result = asyncio.run(daemon.run(once=args.once, background=background))
+    if background:
+        progress.show(final=True)
     if result.output_error:
         print(f"robotd: outputs not written: {result.output_error}", file=sys.stderr)
         return EXIT_FAILED

@@ -162,3 +162,16 @@ def test_map_replay_and_export_write_a_new_directory_by_default(
     (made,) = (tmp_path / "robotd-out").iterdir()
     assert made.name.startswith("map-") and (made / "map.pgm").exists()
     assert not (tmp_path / "map.pgm").exists()  # never into . itself
+
+
+def test_outputs_get_the_process_umask_like_the_recordings(tmp_path: Path) -> None:
+    """0600 before (mkstemp): another account copying a session off the robot could not
+    read it."""
+    import stat
+
+    from services.export import atomic_write
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    atomic_write(tmp_path / "cloud.ply", b"ply\n")
+    assert stat.S_IMODE((tmp_path / "cloud.ply").stat().st_mode) == 0o666 & ~mask

@@ -19,8 +19,8 @@ from robot.daemon import Daemon
 from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
 from services.export import read_ply
-from tests.viewer import protobuf_decoder, view
 from tests.helpers import robotd
+from tests.viewer import protobuf_decoder, view
 
 ROOT = Path(__file__).resolve().parents[1]
 

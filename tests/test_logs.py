@@ -6,8 +6,8 @@ import io
 import json
 import logging
 import os
-from pathlib import Path
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 

@@ -56,8 +56,8 @@ def test_the_sdist_installs_a_robotd_that_checks_and_simulates(tmp_path: Path) -
     where = _run([str(python), "-c", "import robot; print(robot.__file__)"], tmp_path).stdout
     assert str(venv) in where, where  # the installed copy, not this checkout
     # Every module of the wheel imports with the install's dependencies alone.
-    names = [m[:-3].replace("/", ".").removesuffix(".__init__") for m in modules]
-    _run([str(python), "-c", f"import importlib; [importlib.import_module(n) for n in {names!r}]"], tmp_path)  # fmt: skip
+    importable = [m[:-3].replace("/", ".").removesuffix(".__init__") for m in modules]
+    _run([str(python), "-c", f"import importlib; [importlib.import_module(n) for n in {importable!r}]"], tmp_path)  # fmt: skip
     robotd = venv / "bin" / "robotd"
     assert _run([str(robotd), "--version"], tmp_path).stdout.startswith("robotd 0.")
     checked = _run([str(robotd), "check"], tmp_path)

@@ -16,7 +16,6 @@ import datetime as dt
 import json
 import logging
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from drivers.timing import SYSTEM, Timing
 from robot.config import Config, EmulationSection, RobotSection, validate
 from robot.daemon import Daemon, MissionResult
 from robot.hardware import build_robot
+from robot.progress import Progress
 from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot
 from robot.sim.scenarios import Scenario, scenario
@@ -62,39 +62,6 @@ def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, se
         ),
         f"scenario {chosen.name}",
     )
-
-
-class Progress:
-    """A progress bar on a terminal; a log line every ``every_s`` seconds otherwise."""
-
-    def __init__(self, daemon: Daemon, stations: int, *, every_s: float = 10.0) -> None:
-        self.daemon, self.stations, self.every_s = daemon, stations, every_s
-        self.tty = sys.stderr.isatty()
-        self._last = time.monotonic()
-
-    async def run(self) -> None:
-        while True:
-            self.show()
-            await asyncio.sleep(0.5)
-
-    def show(self, final: bool = False) -> None:
-        status = self.daemon.status()
-        done, total = status["steps_done"], max(status["steps_total"], 1)
-        station = max(status["station"], 1)
-        fraction = ((station - 1) + done / total) / self.stations
-        text = (
-            f"station {station}/{self.stations} step {done}/{total} points {status['points']} "
-            f"pauses {status['pauses']} gate {status['motion_gate']}"
-        )
-        if self.tty:
-            bar = "#" * int(fraction * 30)
-            sys.stderr.write(f"\r[{bar:<30}] {fraction * 100:5.1f}% {text}   ")
-            if final:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-        elif final or time.monotonic() - self._last >= self.every_s:
-            self._last = time.monotonic()
-            log.info("progress %.0f%% %s", fraction * 100, text.replace(" ", "_", 0))
 
 
 def default_out_dir(name: str) -> Path:
