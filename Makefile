@@ -23,7 +23,7 @@ run: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
 
-# The full-length runs behind the short forms in `make test` (seed 000's hour in the room).
+# The full-length runs behind the short forms in `make test` (Toda's hour in the room).
 soak: $(STAMP)
 	$(BIN)/python -m pytest -m soak
 

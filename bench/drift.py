@@ -1,4 +1,4 @@
-"""Seed 000 experiments 2 and 3 in the simulator: does a static lidar's pose creep?
+"""Toda experiments 2 and 3 in the simulator: does a static lidar's pose creep?
 
 A URG-04LX model (682 beams, 240 deg, 12 scans/s as in the paper) stands still in the
 ``room`` scenario (walls vibrating by about the sensor's noise) or among the swaying,

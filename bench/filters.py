@@ -1,6 +1,6 @@
 """Which range filter serves best on the LIDAR-Lite v3's noise: RMS error per filter.
 
-Ten samples per step (seed 001), the emulator's noise model (σ 1.25 cm below 5 m, 5 cm
+Ten samples per step (Açıkel & Gökçen), the emulator's noise model (σ 1.25 cm below 5 m, 5 cm
 beyond) plus occasional wild returns (multipath, edges), over ranges from 0.5 to 12 m.
 Prints JSON and a table; the default filter in robot/config.py is the one this favours.
 

@@ -3,7 +3,7 @@
 Runs the work of a sweep step as the daemon does it: ``LidarLiteV3.measure()`` over the
 emulated SMBus against the LIDAR-Lite emulator (acquisition time zero: the sensor never
 makes the pipeline wait), the configured filter over the step's samples, the geometry of
-seed 001 Eq. 5-10 with the head's mounting offsets, a :class:`SweepPoint`, and the live
+Açıkel & Gökçen Eq. 5-10 with the head's mounting offsets, a :class:`SweepPoint`, and the live
 stream (foxglove-sdk) with a real WebSocket viewer subscribed over loopback; recording off.
 
 Figures (JSON, then a table):
@@ -115,7 +115,9 @@ def _viewer(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="length of each run")
-    parser.add_argument("--samples", type=int, default=10, help="samples per step (seed 001: 10)")
+    parser.add_argument(
+        "--samples", type=int, default=10, help="samples per step (Açıkel & Gökçen: 10)"
+    )
     args = parser.parse_args()
     stream = LiveStream("127.0.0.1", 0)
     latencies: list[float] = []

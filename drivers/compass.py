@@ -1,7 +1,7 @@
 """Digital compass: Honeywell HMC5883L or QST QMC5883L, found by probing the bus.
 
 Most "HMC5883L" GY-271/GY-273 boards sold since about 2016 carry the register-incompatible
-QMC5883L at 0x0D, so robotd probes both (hardware.md §2.1): 0x1E answering 'H43' in
+QMC5883L at 0x0D, so robotd probes both: 0x1E answering 'H43' in
 registers 0x0A-0x0C is an HMC5883L; 0x0D answering 0xFF in register 0x0D is a QMC5883L.
 
 Wiring: VCC to 3.3 V (pin 1), GND, SDA to GPIO2 (pin 3), SCL to GPIO3 (pin 5); the board's

@@ -7,9 +7,8 @@ on a Pi 3/4, move Bluetooth off the PL011 (``dtoverlay=disable-bt``) so the port
 rate does not follow the core clock. Default 9600 8N1, one fix per second.
 
 :class:`NmeaDecoder` is pure: raw byte chunks in, :class:`GpsFix` out, and counters of
-what was rejected and why. It handles what real ports deliver (hardware.md §8,
-operations.md §6.3): boot garbage before ``$``, non-ASCII bytes from a wrong baud rate,
-u-blox UBX binary mixed in, sentences truncated or glued together, bad checksums, and
+what was rejected and why. It handles what real ports deliver: boot garbage before ``$``,
+non-ASCII bytes from a wrong baud rate, u-blox UBX binary mixed in, sentences truncated or glued together, bad checksums, and
 NMEA 4.1 RMC sentences whose nav-status field makes pynmea2 call a good fix invalid.
 Nothing is raised to the caller.
 

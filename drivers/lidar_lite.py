@@ -9,7 +9,7 @@ Units: distances in metres (the sensor reports whole centimetres, 16 bits big-en
 signal strength as the raw 0..255 register value. Range about 40 m at a 70 % reflective
 target; accuracy about ±2.5 cm below 5 m, ±10 cm beyond.
 
-Protocol, as Garmin documents it for the v3 (hardware.md §1.6-1.7):
+Protocol, as Garmin documents it for the v3:
 
 * A register write is one transaction: START, address+W, register, value, STOP
   (``write_byte_data``).

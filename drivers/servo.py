@@ -10,7 +10,7 @@ mechanics' end stops, so a servo that buzzes at one is told so rather than drive
 
 Settling: hobby servos report nothing back, so :class:`ServoMotion` models the move: travel
 at ``speed_deg_per_s`` plus a fixed ``settle_s`` for the horn to stop ringing
-(SG90: about 0.1 s per 60°; hardware.md §4.1). :meth:`PanTiltServo.move_to` returns the
+(SG90: about 0.1 s per 60°, its datasheet). :meth:`PanTiltServo.move_to` returns the
 time the horn is expected to have arrived. :meth:`release` stops the pulses: a released
 servo holds by friction and does not twitch with software-PWM jitter.
 """

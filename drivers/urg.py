@@ -1,4 +1,4 @@
-"""Hokuyo URG-04LX 2D lidar over SCIP 2.0 (pyserial), seed 000's sensor.
+"""Hokuyo URG-04LX 2D lidar over SCIP 2.0 (pyserial), Toda's sensor.
 
 Wiring: the URG-04LX-UG01 is a USB CDC-ACM device (``/dev/ttyACM0``, any baud rate; give the
 robotd user the ``dialout`` group); the serial URG-04LX takes 5 V at 500 mA and RS-232

@@ -233,7 +233,7 @@ class GpsSection:
 
 @dataclass(frozen=True)
 class UrgSection:
-    """A Hokuyo URG-04LX 2D lidar (seed 000's sensor), mapped live with every scan."""
+    """A Hokuyo URG-04LX 2D lidar (Toda's sensor), mapped live with every scan."""
 
     enabled: bool = False
     port: str = "/dev/ttyACM0"
@@ -263,7 +263,7 @@ class SweepSection:
     """The scan: pattern, samples per step, the range filter, and the stations.
 
     Steps are visited in serpentine order (pan back and forth while tilt steps), so the
-    servos never fly back across the whole range. Defaults are seed 001's: 1° steps and
+    servos never fly back across the whole range. Defaults are Açıkel & Gökçen's: 1° steps and
     10 samples per step.
     """
 
@@ -274,7 +274,7 @@ class SweepSection:
     tilt_to_deg: float = _num(40.0, -90.0, 90.0, "°")
     tilt_step_deg: float = _num(1.0, 0.1, 90.0, "°")
     samples: int = _num(10, 1, 1000)
-    #: median, mean (seed 001 Eq. 3), ema (what seed 001 tabulates), kalman.
+    #: median, mean (Açıkel & Gökçen Eq. 3), ema (what Açıkel & Gökçen tabulate), kalman.
     filter: Literal["median", "mean", "ema", "kalman"] = "median"
     ema_alpha: float = _num(5.0 / 14.0, 0.01, 1.0)
     #: Stations to sweep from, [x, y] metres in the local frame (x east, y north from the
@@ -291,7 +291,7 @@ class SweepSection:
 
 @dataclass(frozen=True)
 class MotionSection:
-    """The camera's motion gate (seed 001 §2.2.3)."""
+    """The camera's motion gate (Açıkel & Gökçen §2.2.3)."""
 
     enabled: bool = True
     frames_per_s: float = _num(10.0, 0.5, 60.0, "Hz")

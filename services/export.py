@@ -1,12 +1,12 @@
 """Outputs a user expects, each written atomically (temporary file, fsync, rename, fsync dir).
 
 * ``cloud.ply``: binary little-endian PLY: x y z float32, red green blue uint8 coloured by
-  distance from the measuring station (seed 001 Fig. 5), station uint8.
+  distance from the measuring station (Açıkel & Gökçen Fig. 5), station uint8.
 * ``cloud.pcd``: PCD v0.7, binary: x y z float32, rgb packed as PCL does, station uint8.
 * ``path.csv``: the robot's path, time, x, y, yaw (and lat/lon when geo-referenced).
 * ``path.geojson``: the path and the stations as WGS84 coordinates, when a GPS anchor exists.
 * ``cloud_top.png``, ``cloud_perspective.png``: pictures of the cloud coloured by distance
-  with the robot's path in red (seed 001 Fig. 8-9).
+  with the robot's path in red (Açıkel & Gökçen Fig. 8-9).
 
 A power cut while writing leaves the previous file whole, never a torn one.
 """

@@ -1,6 +1,6 @@
-"""Range filters for the N samples taken at each sweep step (seed 001 §2.2.1, Tables 1-2).
+"""Range filters for the N samples taken at each sweep step (Açıkel & Gökçen §2.2.1, Tables 1-2).
 
-Seed 001 takes ten LIDAR readings per 1° servo step and uses "the last value obtained from
+Açıkel & Gökçen take ten LIDAR readings per 1° servo step and uses "the last value obtained from
 the filter" as the step's range. Its equation 3 is the windowed moving average (the mean of
 the last N samples); its tables, however, were produced by something else, which a user
 comparing numbers should know:
@@ -31,9 +31,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
-#: α that reproduces seed 001's tabulated "moving average" (fit to Tables 1 and 2).
+#: α that reproduces Açıkel & Gökçen's tabulated "moving average" (fit to Tables 1 and 2).
 SEED001_ALPHA = 5.0 / 14.0
-#: Gain of seed 001's Table 2 "EKF" column.
+#: Gain of Açıkel & Gökçen's Table 2 "EKF" column.
 SEED001_EKF_GAIN = 9.0 / 19.0
 
 FilterName = Literal["median", "mean", "ema", "kalman"]
@@ -49,7 +49,7 @@ class RangeFilter(Protocol):
 
 class _Traced:
     def estimate(self, samples: Sequence[float]) -> float:
-        """The filter's last output over the samples (seed 001: "the last value")."""
+        """The filter's last output over the samples (Açıkel & Gökçen: "the last value")."""
         if not samples:
             raise ValueError("a filter needs at least one sample")
         return self.trace(samples)[-1]
@@ -60,7 +60,7 @@ class _Traced:
 
 @dataclass(frozen=True)
 class MovingAverage(_Traced):
-    """Seed 001 Eq. 3: the mean of the last ``window`` samples (fewer at the start)."""
+    """Açıkel & Gökçen Eq. 3: the mean of the last ``window`` samples (fewer at the start)."""
 
     window: int = 10
 
@@ -128,7 +128,7 @@ class KalmanFilter1D(_Traced):
 
 @dataclass(frozen=True)
 class Seed001Ekf(_Traced):
-    """The filter behind seed 001's Table 2 "EKF" column, kept to document the finding:
+    """The filter behind Açıkel & Gökçen's Table 2 "EKF" column, kept to document the finding:
     every output is ``first + K (z_k - first)``; the state never advances."""
 
     gain: float = SEED001_EKF_GAIN

@@ -4,7 +4,7 @@ The robot's local frame is anchored at the first valid GPS fix, or a configured 
 point's latitude, longitude and altitude come from its local (east, north, up) through the
 WGS84 ellipsoid: geodetic to earth-centred earth-fixed (ECEF), then rotated into the local
 frame at the anchor. This is exact, not a flat-earth approximation, so it holds over the
-40 m yard of seed 001 and beyond. (Constants: NIMA TR8350.2, WGS84.)
+40 m yard of Açıkel & Gökçen and beyond. (Constants: NIMA TR8350.2, WGS84.)
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""From a range and two servo angles to a point in the world (seed 001 Eq. 5-10).
+"""From a range and two servo angles to a point in the world (Açıkel & Gökçen Eq. 5-10).
 
 Frames (all right-handed, metres, z up):
 
-* **sensor** (seed 001 Fig. 3): origin at the head, Eq. 5-8:
+* **sensor** (Açıkel & Gökçen Fig. 3): origin at the head, Eq. 5-8:
   ``x = d cos φ cos θ, y = d cos φ sin θ, z = d sin φ`` with θ the azimuth (pan, positive to
   the left) and φ the elevation (tilt, positive up).
 * **robot**: origin on the floor under the robot's turning centre, x forward, y left.
@@ -38,7 +38,7 @@ class HeadGeometry:
 
 
 def spherical_to_cartesian(range_m: Any, pan_deg: Any, tilt_deg: Any) -> Array:
-    """Seed 001 Eq. 5-8: (N,) ranges and angles to (N, 3) points in the sensor frame."""
+    """Açıkel & Gökçen Eq. 5-8: (N,) ranges and angles to (N, 3) points in the sensor frame."""
     d = np.asarray(range_m, dtype=np.float64)
     theta = np.radians(np.asarray(pan_deg, dtype=np.float64))
     phi = np.radians(np.asarray(tilt_deg, dtype=np.float64))
@@ -101,7 +101,7 @@ def world_point(
 
 
 def robot_to_world(points: Any, x_m: Any, y_m: Any, yaw_rad: Any, z_m: Any = 0.0) -> Array:
-    """Seed 001 Eq. 9-10: rotate by the yaw about z, then translate.
+    """Açıkel & Gökçen Eq. 9-10: rotate by the yaw about z, then translate.
 
     ``points`` is (N, 3); the pose arguments are scalars or (N,) arrays (each point with the
     pose at the time its samples were taken).

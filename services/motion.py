@@ -1,8 +1,8 @@
-"""Motion detection by frame differencing, and the gate that pauses a sweep (seed 001 §2.2.3).
+"""Motion detection by frame differencing, and the gate that pauses a sweep (Açıkel & Gökçen §2.2.3).
 
-Seed 001 takes the first image of the scene as the background and marks the pixels that
+Açıkel & Gökçen take the first image of the scene as the background and marks the pixels that
 differ in later frames; when something moves the measurement pauses "until the environment
-is restored". :class:`MotionDetector` does that with OpenCV (hardware.md §10.1): greyscale,
+is restored". :class:`MotionDetector` does that with OpenCV: greyscale,
 Gaussian blur, absolute difference against the background, threshold, dilate, external
 contours, and keeps the contours above a minimum area (their bounding boxes are what the
 live stream draws).

@@ -1,6 +1,6 @@
 """Differential-drive odometry, compass/wheel heading fusion, and a pose for any time.
 
-Wheel odometry (hardware.md §5.3): per update ``d = (d_R + d_L) / 2``,
+Wheel odometry: per update ``d = (d_R + d_L) / 2``,
 ``Δψ = (d_R - d_L) / b`` (b the track width), integrated at the midpoint heading. It is
 good over a few metres and fast turns, and drifts without bound: a 1 % error in one wheel's
 size bends every straight line.

@@ -1,11 +1,11 @@
 """The sweep: pan/tilt steps, N LIDAR samples each, filtered into world-frame points.
 
-One step (DESIGN.md, data flow): command both servos, wait until the settle-time model
+One step: command both servos, wait until the settle-time model
 says the horn has arrived, take N samples, filter them into one range, turn it into a point
 with the robot's pose at the middle of the samples, and hand it on. Steps are visited in
 serpentine order, so the pan servo never flies back across its range.
 
-Motion (seed 001): the sweep waits while the motion gate is closed. The camera sees motion
+Motion (Açıkel & Gökçen): the sweep waits while the motion gate is closed. The camera sees motion
 only a frame or two after it starts, so a step is not final when its samples are in: it is
 held until the gate has seen two still frames taken after the step's last sample (a person
 entering can show as a sliver too small for the detector in the first frame). If instead

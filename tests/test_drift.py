@@ -1,4 +1,4 @@
-"""Seed 000's drift experiments, short form (the full hour: bench/drift.py, marker `soak`)."""
+"""Toda's drift experiments, short form (the full hour: bench/drift.py, marker `soak`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from bench import drift
 
 
 def test_room_with_robotd_update_holds_the_hour_figures_over_a_short_run() -> None:
-    # Seed 000 exp. 2: after one hour |dx|, |dy| <= 1 cm and |dtheta| <= 0.05 deg. A run that
+    # Toda exp. 2: after one hour |dx|, |dy| <= 1 cm and |dtheta| <= 0.05 deg. A run that
     # holds them for an hour holds them at any point of it: 2 minutes must be inside.
     r = drift.run("room", "robotd", 1500)
     dx, dy, dth = r.mean_last_10s

@@ -1,4 +1,4 @@
-"""Seed 001 Tables 1 and 2, reproduced from their sensor columns, and the filters' behaviour."""
+"""Açıkel & Gökçen Tables 1 and 2, reproduced from their sensor columns, and the filters' behaviour."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from services.filters import (
     make_filter,
 )
 
-# Seed 001 Table 1: ten readings of a point at 150 cm, and its "moving average filter" column.
+# Açıkel & Gökçen Table 1: ten readings of a point at 150 cm, and its "moving average filter" column.
 TABLE1_SENSOR = [149.3, 150.3, 152.6, 148.1, 151.2, 150.5, 149.2, 153.1, 149.9, 149.8]
 TABLE1_FILTERED = [
     149.3,
@@ -31,7 +31,7 @@ TABLE1_FILTERED = [
     150.654,
     150.349,
 ]
-# Seed 001 Table 2: a point at 263 cm; moving-average and "EKF" columns.
+# Açıkel & Gökçen Table 2: a point at 263 cm; moving-average and "EKF" columns.
 TABLE2_SENSOR = [258, 260, 260, 258, 257, 259, 265, 262, 256, 268, 259, 264, 262, 264]
 TABLE2_MOVING_AVERAGE = [
     258, 258.714, 259.173, 258.754, 258.128, 258.439, 260.782,

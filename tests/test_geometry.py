@@ -1,4 +1,4 @@
-"""Seed 001 Eq. 5-10 with known geometry, round trips, and the local tangent plane."""
+"""Açıkel & Gökçen Eq. 5-10 with known geometry, round trips, and the local tangent plane."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Register-level emulators of the HMC5883L and QMC5883L compass chips (hardware.md §2).
+"""Register-level emulators of the HMC5883L and QMC5883L compass chips.
 
 What they measure comes from an injected ``field_at()`` returning the field in the chip's
 axes, microtesla ``(x, y, z)``. Both scale, clip and lay out the counts exactly as the

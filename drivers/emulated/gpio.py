@@ -1,4 +1,4 @@
-"""gpiozero ``MockFactory`` pins driven like the robot's parts (hardware.md §6).
+"""gpiozero ``MockFactory`` pins driven like the robot's parts.
 
 * :func:`mock_factory` gives a factory whose pins support PWM (servos, motors need it).
 * :class:`QuadratureEncoderEmulator` drives an encoder's A/B inputs through full quadrature

@@ -1,4 +1,4 @@
-"""Register-level emulator of the Garmin LIDAR-Lite v3 (hardware.md §1.2-1.10).
+"""Register-level emulator of the Garmin LIDAR-Lite v3.
 
 What it "sees" comes from an injected ``range_at()`` callable returning the true distance
 in metres (None for no target within range); it knows nothing of worlds. It keeps the v3

@@ -2,7 +2,7 @@
 
 ``NmeaPty`` opens a pty pair; ``port_name`` (``/dev/pts/N``) is what the code under test
 gives to ``serial.Serial``. Sentences written to the master side arrive on the port with
-the same framing, buffering and timeouts as a UART (hardware.md §9.1). Open the serial
+the same framing, buffering and timeouts as a UART. Open the serial
 side before writing: pyserial puts the terminal in raw mode when it opens it.
 
 :func:`gga` and :func:`rmc` format sentences with correct checksums from a position, so the

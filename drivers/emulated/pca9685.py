@@ -1,4 +1,4 @@
-"""Register-level emulator of the NXP PCA9685 16-channel PWM controller (hardware.md §4.4)."""
+"""Register-level emulator of the NXP PCA9685 16-channel PWM controller."""
 
 from __future__ import annotations
 

@@ -2,13 +2,13 @@
 
 The sensor model is the URG-04LX's SCIP 2.0 ``PP`` reply: 1024 steps per turn
 (0.3516 deg), steps 44-725 measured (682 beams, 239.77 deg), step 384 straight ahead,
-600 rpm (10 scans/s; seed 000 ran at 12), 20-5600 mm. Ranges are whole millimetres;
+600 rpm (10 scans/s; Toda ran at 12), 20-5600 mm. Ranges are whole millimetres;
 a beam that meets nothing within 5.6 m reads 0 (the URG's "no return" error code).
 
 Range noise is Gaussian with sigma = max(10 mm, 0.75 % of the range): the data sheet's
-+-10 mm up to 1 m and seed 000's "about 3 cm at 4 m". ``wall_vibration_m`` moves every wall
++-10 mm up to 1 m and Toda's "about 3 cm at 4 m". ``wall_vibration_m`` moves every wall
 along its normal by an independent Gaussian amount on every scan: the "measured position
-vibrates" of seed 000's experiment 2, the source of the creep it measures. Trunks sway
+vibrates" of Toda's experiment 2, the source of the creep it measures. Trunks sway
 and leaves scatter as the world defines them (experiment 3).
 """
 

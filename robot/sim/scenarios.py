@@ -1,13 +1,13 @@
 """Named, seeded scenarios: a world, where the robot starts, its stations, who walks by.
 
-* ``room``: seed 000 experiment 1: a 6.0 x 3.5 m room with furniture, joined to a 2.2 m
+* ``room``: Toda experiment 1: a 6.0 x 3.5 m room with furniture, joined to a 2.2 m
   wide corridor by a 0.8 m door; three stations symmetric around the room's centre
-  (seed 001 merges three such stations); a person walks in through the door during the
+  (Açıkel & Gökçen merge three such stations); a person walks in through the door during the
   second station, in front of the camera, and out again.
-* ``trees``: seed 000 experiment 3: a 10 x 6 m garden behind a low fence with three trees
+* ``trees``: Toda experiment 3: a 10 x 6 m garden behind a low fence with three trees
   swaying in about 1 m/s of wind, their low leaves a noisy layer around each trunk.
-* ``hall``: a 25 x 20 m (500 m²) hall with a grid of pillars, like seed 001's mosque.
-* ``yard``: an outdoor area 40 m across with a GPS origin (seed 001's outdoor claim).
+* ``hall``: a 25 x 20 m (500 m²) hall with a grid of pillars, like Açıkel & Gökçen's mosque.
+* ``yard``: an outdoor area 40 m across with a GPS origin (Açıkel & Gökçen's outdoor claim).
 
 Every scenario gives a sweep pattern sized for the simulator; ``short=True`` gives the
 coarse pattern CI runs.
@@ -103,7 +103,7 @@ def _room(seed: int) -> Scenario:
         Pattern(-90, 90, 2.0, -20, 40, 2.0, 10),
         Pattern(-90, 90, 6.0, -20, 40, 10.0, 5),
         walker_station=2,
-        description="6.0 x 3.5 m room, 0.8 m door to a 2.2 m corridor (seed 000 exp. 1)",
+        description="6.0 x 3.5 m room, 0.8 m door to a 2.2 m corridor (Toda exp. 1)",
     )
 
 
@@ -149,7 +149,7 @@ def _trees(seed: int) -> Scenario:
         Pattern(-90, 90, 3.0, -10, 40, 3.0, 10),
         Pattern(-90, 90, 9.0, -10, 30, 10.0, 5),
         gps_origin=(39.8905, 32.7830, 941.0),
-        description="10 x 6 m garden, three trees swaying in ~1 m/s wind (seed 000 exp. 3)",
+        description="10 x 6 m garden, three trees swaying in ~1 m/s wind (Toda exp. 3)",
     )
 
 
@@ -181,7 +181,7 @@ def _hall(seed: int) -> Scenario:
         centre,
         Pattern(-90, 90, 3.0, -10, 45, 3.0, 10),
         Pattern(-90, 90, 10.0, -10, 45, 15.0, 5),
-        description="25 x 20 m hall with pillars (seed 001's mosque, Fig. 9)",
+        description="25 x 20 m hall with pillars (Açıkel & Gökçen's mosque, Fig. 9)",
     )
 
 
@@ -210,7 +210,7 @@ def _yard(seed: int) -> Scenario:
         Pattern(-90, 90, 3.0, -10, 30, 3.0, 10),
         Pattern(-90, 90, 10.0, -10, 30, 10.0, 5),
         gps_origin=(39.8890, 32.7800, 940.0),
-        description="outdoor area 40 m across with a GPS origin (seed 001)",
+        description="outdoor area 40 m across with a GPS origin (Açıkel & Gökçen)",
     )
 
 

@@ -6,7 +6,7 @@ Everything is in the world frame: x east, y north, z up, metres. Surfaces:
   (room walls, box sides, pillars);
 * **slabs**: horizontal rectangles (floor, ceiling, box tops);
 * **trunks**: vertical cylinders that sway: the centre at height z moves by
-  ``amplitude (z / height)² sin(2π f t + phase)`` along the wind (seed 000 experiment 3);
+  ``amplitude (z / height)² sin(2π f t + phase)`` along the wind (Toda experiment 3);
 * **leaves**: a noisy annulus around a trunk: a ray crossing it is stopped with a
   probability per metre of canopy, at a random depth (drawn from the world's seeded RNG);
 * **person**: a cylinder 0.22 m in radius and 1.7 m tall walking a path.

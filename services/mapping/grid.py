@@ -1,4 +1,4 @@
-"""A 2D log-odds occupancy grid sharpened after every update by lateral inhibition (seed 000).
+"""A 2D log-odds occupancy grid sharpened after every update by lateral inhibition (Toda).
 
 Frame and storage: world x east, y north, metres. Cell ``(row, col)`` covers
 ``x in [origin_x + col * res, origin_x + (col + 1) * res)`` and the same for y with ``row``;
@@ -11,14 +11,14 @@ Layers:
 * ``evidence``: clamped log-odds per cell, the sum of every scan's hits and misses (OctoMap's
   constants: hit 0.7 -> +0.85, miss 0.4 -> -0.41, clamp [-2, +3.5]). Each cell gets at most one
   update per scan and a hit overrides a miss, as Hector and Cartographer do.
-* ``inhibited``: Eq. 1 of seed 000, the 3 x 3 lateral-inhibition kernel (centre 1, the eight
+* ``inhibited``: Eq. 1 of Toda, the 3 x 3 lateral-inhibition kernel (centre 1, the eight
   neighbours -1/20) applied to ``evidence`` after every update. This is the occupancy map
   that is published and saved.
 * ``hits``: the density of beam endpoints, and ``pyramid``, what the matcher aligns scans to
   at full, half and quarter resolution (see "What the matcher aligns to" below).
 
-Why the kernel acts on log-odds and why its output is not fed back into ``evidence``
-(the "think through what Eq. 1 means" part). The kernel's gain on a uniform patch is
+Why the kernel acts on log-odds and why its output is not fed back into ``evidence``.
+The kernel's gain on a uniform patch is
 1 - 8/20 = 0.6. On log-odds, 0 (unknown) is a fixed point, free and occupied keep their sign,
 and a cell's value is lowered by the evidence of its neighbours: a wall one cell thick
 keeps most of its value while the cells beside it, with occupied neighbours on one side,
@@ -34,7 +34,7 @@ evidence after every update keeps the sharpening and the long memory, and is exa
 only on the window a scan touched: the kernel is linear and local, so the filtered value can
 change only within one cell of a changed cell (tests prove window == whole grid).
 
-What the matcher aligns to (``field``). Seed 000's creep, measured in ``bench/drift.py``:
+What the matcher aligns to (``field``). Toda's creep, measured in ``bench/drift.py``:
 matching the inhibited occupancy map itself (``field = "occupancy"``) walks a static lidar
 away along its axis at 0.6 mm per scan in the room, 1.4 mm among the trees, with Eq. 1
 only 11-14 % slower than without. Free space carved to each noisy range wears the near face
@@ -61,7 +61,7 @@ import numpy as np
 
 Array = np.ndarray[Any, Any]
 
-#: Eq. 1 of seed 000: centre 1, the eight neighbours -1/20.
+#: Eq. 1 of Toda: centre 1, the eight neighbours -1/20.
 SEED_000_CENTRE = 1.0
 SEED_000_NEIGHBOUR = -1.0 / 20.0
 
@@ -92,7 +92,7 @@ def lateral_inhibition(grid: Array, kernel: Array | None = None) -> Array:
 
 @dataclass(frozen=True)
 class GridSettings:
-    """How the grid is built; defaults are seed 000's (4 cm cells, Eq. 1 kernel)."""
+    """How the grid is built; defaults are Toda's (4 cm cells, Eq. 1 kernel)."""
 
     resolution_m: float = 0.04
     hit: float = 0.85  # log-odds added by a beam ending in the cell (p = 0.7)

@@ -1,4 +1,4 @@
-"""The 2D mapper: match each scan to the map, then add it to the map (seed 000's loop).
+"""The 2D mapper: match each scan to the map, then add it to the map (Toda's loop).
 
 A :class:`Scan` is one revolution of a 2D lidar: ranges in metres with their beam angles
 (radians, counter-clockwise, 0 = the lidar's forward axis). The mapper tracks the pose of the

@@ -1,6 +1,6 @@
 """Scan-to-map localisation: Gauss-Newton on the interpolated map, coarse to fine.
 
-Seed 000 matched scans to the map with ICP and notes that the LI update does not depend on
+Toda matched scans to the map with ICP and notes that the LI update does not depend on
 the matcher. robotd matches each scan to the occupancy map itself the way Hector SLAM does
 (Kohlbrecher et al. 2011) rather than with ICP, because:
 
