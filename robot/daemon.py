@@ -118,8 +118,14 @@ class Daemon:
         self.serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
         self.camera_worker = DeviceWorker("camera", inline=inline, timeout_s=15.0)
         self.urg_worker = DeviceWorker("urg", inline=inline, timeout_s=2.0)
-        #: Every bus worker: the watchdog watches them all, shutdown stops them all.
-        self.workers = (self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker)
+        #: Scan matching and map updates: milliseconds a scan, more when the grid grows or a
+        #: station's ring is matched, so never on the loop. One thread owns the maps: the
+        #: pictures and the published grid are taken from them on it too.
+        self.mapping = DeviceWorker("mapping", inline=inline, timeout_s=30.0)
+        #: Every worker: the watchdog watches them all, shutdown stops them all.
+        self.workers = (
+            self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker, self.mapping
+        )  # fmt: skip
         enc = config.encoders
         self.pose = PoseService(
             robot.left_encoder,
@@ -289,17 +295,21 @@ class Daemon:
 
     # ---------------------------------------------------------------- outputs
 
-    def _output_job(self) -> Callable[[], list[str]]:
-        """On the loop: a snapshot of what the outputs are made of. The job it returns writes
-        them (cloud, path, pictures, map; each replaced atomically) from any thread."""
+    async def _output_job(self) -> Callable[[], list[str]]:
+        """A snapshot of what the outputs are made of (the maps' on their worker). The job it
+        returns writes them (cloud, path, pictures, map; each replaced atomically) from any
+        thread."""
         points = list(self.result.points)
         path = self.pose.history.path()
         self.result.path = path
         anchor = self.gps.anchor
         stations = [(x, y) for x, y, _, _ in self.result.station_poses]
         mapper = self.urg_map.mapper or self.station_map.mapper
-        grid = mapper.grid.snapshot() if mapper is not None else None
-        trajectory = mapper.trajectory.rows() if mapper is not None else []
+        grid, trajectory = (
+            await self.mapping.call(lambda: (mapper.grid.snapshot(), mapper.trajectory.rows()))
+            if mapper is not None
+            else (None, [])
+        )
         out_dir = self.out_dir
 
         def job() -> list[str]:
@@ -316,8 +326,8 @@ class Daemon:
         ``result.output_error``; the daemon goes on."""
         if self._released:
             return self.result.outputs
-        job = self._output_job()
         try:
+            job = await self._output_job()
             written = await off_loop(job)
         except OSError as exc:
             self.result.output_error = (
@@ -465,10 +475,12 @@ class Daemon:
             "worst_loop_lag_ms": round(self.loop_lag_s * 1e3, 1),
         }
 
-    def _map_station(
+    async def _map_station(
         self, points: list[SweepPoint], pose: tuple[float, float, float], stamp_ns: int
     ) -> None:
-        corrected = self.station_map.add_station(points, pose, stamp_ns / 1e9)
+        corrected = await self.mapping.call(
+            self.station_map.add_station, points, pose, stamp_ns / 1e9
+        )
         grid = self.station_map.grid
         if corrected is None or grid is None:
             return
@@ -480,9 +492,8 @@ class Daemon:
             math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
         )
         if self.stream is not None:
-            self.stream.publish_map(
-                occupancy_percent(grid), grid.origin, grid.resolution, corrected, stamp_ns
-            )
+            cells = await self.mapping.call(occupancy_percent, grid)
+            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, stamp_ns)
 
     async def _urg_mapping(self) -> None:
         """Every URG-04LX scan matched to its map (odometry + compass as the first guess),
@@ -517,11 +528,14 @@ class Daemon:
                     "odometry_pose": list(pose),
                 },
             )
-            corrected = self.urg_map.add(Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), pose)
+            corrected = await self.mapping.call(
+                self.urg_map.add, Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), pose
+            )
             grid = self.urg_map.grid
             if self.stream is not None and grid is not None and now >= next_publish:
+                cells = await self.mapping.call(occupancy_percent, grid)
                 self.stream.publish_map(
-                    occupancy_percent(grid), grid.origin, grid.resolution, corrected, int(now * 1e9)
+                    cells, grid.origin, grid.resolution, corrected, int(now * 1e9)
                 )
                 next_publish = now + 1.0
             await asyncio.sleep(u.period_s)
@@ -584,7 +598,7 @@ class Daemon:
             )
             points = await self.sweeper.sweep(self.pattern, station)
             self._flush_batch()
-            self._map_station(points, (here.x_m, here.y_m, here.yaw_rad), here.stamp_ns)
+            await self._map_station(points, (here.x_m, here.y_m, here.yaw_rad), here.stamp_ns)
             log.info(
                 "sweep done station=%d points=%d failed=%d",
                 station,

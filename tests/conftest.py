@@ -30,7 +30,8 @@ def pin_factory() -> Iterator[MockFactory]:
 
 @pytest.fixture
 def state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """Keep calibration files of the emulated robot out of the user's home."""
+    """Keep calibration files of the emulated robot out of the user's home; returns the
+    emulated robot's state directory."""
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     monkeypatch.delenv("STATE_DIRECTORY", raising=False)
-    return tmp_path / "state" / "robotd"
+    return tmp_path / "state" / "robotd" / "emulated"
