@@ -23,7 +23,8 @@ run: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
 
-# The full-length runs behind the short forms in `make test` (Toda's hour in the room).
+# The full-length runs behind the short forms in `make test` (Toda's hour in the room, 100
+# stalled viewers for 5 minutes). `python bench/soak.py` measures memory over hours.
 soak: $(STAMP)
 	$(BIN)/python -m pytest -m soak
 
@@ -40,6 +41,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/filters.py
 	$(BIN)/python bench/map_real.py
 	$(BIN)/python bench/drift.py
+	$(BIN)/python bench/viewers.py --stalled 100 --slow
 
 # On the Raspberry Pi, as root: user, /opt/robotd venv, /etc/robotd/robotd.toml (kept if it
 # exists), the systemd unit, enabled. See systemd/install.sh.

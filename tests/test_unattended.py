@@ -199,7 +199,18 @@ def test_a_slow_viewer_stays_connected_and_gets_whole_messages() -> None:
 def test_the_daemon_keeps_its_watchdog_with_a_hundred_stalled_viewers(tmp_path: Path) -> None:
     """The real daemon process under a notify socket, the stream capped at 100 viewers, 100
     stalled viewers on every topic: WATCHDOG keeps coming at its period, SIGTERM exits 0.
-    (``make soak`` holds them for 5 minutes; here 15 s.)"""
+    (``make soak`` holds them for 5 minutes; here 10 s.)"""
+    _hundred_stalled_viewers(tmp_path, hold_s=10.0)
+
+
+@pytest.mark.soak
+def test_the_daemon_keeps_its_watchdog_with_a_hundred_stalled_viewers_for_five_minutes(
+    tmp_path: Path,
+) -> None:
+    _hundred_stalled_viewers(tmp_path, hold_s=300.0)
+
+
+def _hundred_stalled_viewers(tmp_path: Path, hold_s: float) -> None:
     with socket.socket() as probe:  # a free port for the stream
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -207,7 +218,6 @@ def test_the_daemon_keeps_its_watchdog_with_a_hundred_stalled_viewers(tmp_path: 
         "[sweep]\npan_step_deg = 2\ntilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 2\n"
         f"[stream]\nport = {port}\nmax_viewers = 100\nbacklog_messages = 64\n"
     )
-    hold_s = 15.0
     pings: list[float] = []
     statuses: list[str] = []
     with daemon_under_systemd(tmp_path, config) as (process, server):
