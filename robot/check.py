@@ -305,10 +305,11 @@ def _check_gps(robot: Robot) -> Row:
         )
     deadline = time.monotonic() + robot.config.gps.check_timeout_s
     fixes = 0
-    # Wait for a fix, or until the time is up; sentences without a fix still pass.
-    while not fixes and time.monotonic() < deadline:
-        fixes += len(gps.poll())
     counters = gps.decoder.counters
+    # Until a fix, or the receiver's own word that it has none (a position sentence saying
+    # "no fix": it talks, which is all a check needs indoors), or the time is up.
+    while not fixes and not counters["no_fix"] and time.monotonic() < deadline:
+        fixes += len(gps.poll())
     if not gps.last_sentence_ns:
         if counters["garbage_bytes"] or counters["non_ascii"]:
             return Row(
