@@ -300,7 +300,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     from robot.hardware import build_robot
 
-    robot = build_robot(config)
+    emulator = None
+    if config.emulated:  # the composition root builds the emulated robot and hands it down
+        from robot.sim.robot import emulated_robot
+
+        emulator = emulated_robot(config)
+    robot = build_robot(config, emulator=emulator)
     try:
         if args.command == "check":
             from robot.check import check_failed, render, run_checks

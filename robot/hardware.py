@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from drivers.bus import I2CBus
 from drivers.camera import Camera, FrameSource, open_capture
@@ -55,6 +55,23 @@ def calibration_path(config: Config) -> Path:
     return path if path.is_absolute() else state_directory(config) / path
 
 
+class Emulator(Protocol):
+    """What the emulated robot hands the hardware layer in place of real buses: an SMBus
+    with the emulated chips on it, a gpiozero pin factory, the names of the ptys its GPS and
+    URG emulators write to, and a frame source. :class:`robot.sim.robot.SimRobot` is one;
+    the layer above (the CLI, the simulation runner) builds it and passes it in, so this
+    layer never imports the simulator."""
+
+    bus: Any
+    pin_factory: Any
+    gps_port: str
+    urg_port: str
+
+    def open_camera(self) -> FrameSource: ...
+
+    def close(self) -> None: ...
+
+
 @dataclass
 class Robot:
     """Every driver that could be built, and why the others could not."""
@@ -75,7 +92,7 @@ class Robot:
     urg: Any = None  # drivers.urg.Urg04lx when [urg] is enabled
     camera: Camera | None = None
     problems: dict[str, BaseException] = field(default_factory=dict)
-    emulator: Any = None
+    emulator: Emulator | None = None
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -91,14 +108,17 @@ class Robot:
 
 
 def build_robot(
-    config: Config, *, sim: Any = None, timing: Timing = SYSTEM, inline: bool = False
+    config: Config,
+    *,
+    emulator: Emulator | None = None,
+    timing: Timing = SYSTEM,
+    inline: bool = False,
 ) -> Robot:
     """Open every configured part. Never raises for a missing or broken part.
 
-    With ``hardware = "emulated"`` the parts are the emulators of ``sim`` (a
-    :class:`robot.sim.robot.SimRobot`); without one, the ``room`` scenario on the wall
-    clock with a thread moving the body. ``inline``: the simulator calls drivers on the
-    event loop, so the GPS port is opened non-blocking.
+    With ``hardware = "emulated"`` the parts are ``emulator``'s (required then: the layer
+    above builds it, see :func:`robot.sim.robot.emulated_robot`). ``inline``: the simulator
+    calls drivers on the event loop, so the GPS port is opened non-blocking.
     """
     robot = Robot(config, timing=timing)
     pin_factory: Any = None
@@ -106,15 +126,8 @@ def build_robot(
     urg_port = config.urg.port
     camera_opener: Callable[[], FrameSource]
     if config.emulated:
-        emulator = sim
         if emulator is None:
-            from robot.sim.robot import SimRobot
-            from robot.sim.scenarios import scenario
-
-            emulator = SimRobot(
-                config, scenario("room", config.emulation.seed), timing=timing, threaded=True
-            )
-            emulator.start_thread()
+            raise ValueError('robot.hardware = "emulated" needs an emulator to build on')
         robot.emulator = emulator
         robot._closers.append(emulator.close)
         robot.i2c = emulator.bus

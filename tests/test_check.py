@@ -10,11 +10,12 @@ from robot.check import render, run_checks
 from robot.cli import main
 from robot.config import Config, EmulationSection, GpsSection
 from robot.hardware import build_robot
+from robot.sim.robot import emulated_robot
 
 
 def check(*faults: str) -> dict[str, tuple[bool, str, str]]:
     config = Config(emulation=EmulationSection(faults=faults), gps=GpsSection(check_timeout_s=1.5))
-    robot = build_robot(config)
+    robot = build_robot(config, emulator=emulated_robot(config))
     try:
         rows = run_checks(robot)
     finally:

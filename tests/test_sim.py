@@ -105,7 +105,7 @@ def test_simulated_sensors_run_the_real_drivers(tmp_path: Path) -> None:
     config = sim_config(load_config(None), chosen, out_dir=tmp_path, short=True, seed=0)
     timing = ManualTiming()
     sim = SimRobot(config, chosen, timing=timing, threaded=False)
-    robot = build_robot(config, sim=sim, timing=timing, inline=True)
+    robot = build_robot(config, emulator=sim, timing=timing, inline=True)
     try:
         assert isinstance(robot.lidar, LidarLiteV3)
         assert isinstance(robot.i2c, EmulatedSMBus) and robot.i2c is sim.bus
@@ -125,7 +125,8 @@ def test_simulated_sensors_run_the_real_drivers(tmp_path: Path) -> None:
 
 def test_motion_burst_mid_sweep_pauses_and_remeasures(tmp_path: Path) -> None:
     def walk_in_front(daemon: Daemon) -> None:
-        sim: SimRobot = daemon.robot.emulator
+        sim = daemon.robot.emulator
+        assert isinstance(sim, SimRobot)
 
         def start() -> None:
             # A person crosses in front of station 1, in the camera's view, mid-sweep.
@@ -158,7 +159,8 @@ def test_lidar_gone_for_5_s_degrades_and_resumes(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     def unplug(daemon: Daemon) -> None:
-        sim: SimRobot = daemon.robot.emulator
+        sim = daemon.robot.emulator
+        assert isinstance(sim, SimRobot)
 
         def unplug_now() -> None:
             sim.bus.detach(0x62)

@@ -529,3 +529,13 @@ class SimRobot:
         self.gps_pty.close()
         if self.urg is not None:
             self.urg.close()
+
+
+def emulated_robot(config: Config) -> SimRobot:
+    """The emulated robot ``robotd run``, ``check`` and ``calibrate`` use without hardware:
+    the ``room`` scenario on the wall clock, a thread moving the body."""
+    from robot.sim.scenarios import scenario
+
+    sim = SimRobot(config, scenario("room", config.emulation.seed), threaded=True)
+    sim.start_thread()
+    return sim

@@ -98,7 +98,7 @@ def run_sim(
     timing: Timing = SYSTEM if realtime else VirtualTiming(loop)  # type: ignore[arg-type]
     wall_start = time.monotonic()
     sim = SimRobot(config, chosen, timing=timing, threaded=realtime)
-    robot = build_robot(config, sim=sim, timing=timing, inline=not realtime)
+    robot = build_robot(config, emulator=sim, timing=timing, inline=not realtime)
     daemon = Daemon(config, robot, out, inline=not realtime)
     progress = Progress(daemon, len(config.sweep.stations))
     if on_daemon is not None:
