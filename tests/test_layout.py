@@ -4,7 +4,6 @@ by their authors, nothing points at documents outside the repository."""
 from __future__ import annotations
 
 import ast
-import shutil
 import subprocess
 from pathlib import Path
 
