@@ -4,6 +4,7 @@ by their authors, nothing points at documents outside the repository."""
 from __future__ import annotations
 
 import ast
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -55,8 +56,10 @@ def test_only_the_composition_root_reaches_into_the_simulator() -> None:
 
 
 def test_the_papers_are_cited_by_their_authors_and_nothing_points_outside() -> None:
+    git = shutil.which("git")
+    assert git is not None
     tracked = subprocess.run(
-        ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True
+        [git, "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout.split()
     texts = [f for f in tracked if f.endswith((".py", ".md", ".toml", ".service", ".sh"))]
     texts = [f for f in texts if not f.startswith("tests/data/") and f != "tests/test_layout.py"]
