@@ -14,8 +14,39 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_robotd(args: list[str], timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """Run a robotd command line (:func:`robotd` or ``[sys.executable, "-c", ...]``) to its
+    end from the checkout, output captured as text; bounded by ``timeout_s``."""
+    return subprocess.run(
+        args, capture_output=True, text=True, timeout=timeout_s, check=False, cwd=ROOT
+    )
+
+
+def cli(args: list[str], capsys: Any) -> tuple[int, str, str]:
+    """``robot.cli.main(args)`` in this process: (exit status, stdout, stderr).
+
+    main() installs its log handler on this test's captured stderr, which closes with the
+    test: the handler is taken off again here."""
+    import logging
+
+    from robot.cli import main
+
+    try:
+        code = main(args)
+    except SystemExit as exc:  # argparse: --help, --version, usage errors
+        code = int(exc.code or 0)
+    finally:
+        root = logging.getLogger()
+        for handler in list(root.handlers):
+            if getattr(handler, "_robotd", False):
+                root.removeHandler(handler)
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
 def robotd(config: Path, *args: str) -> list[str]:

@@ -7,7 +7,6 @@ block a reader that opens it naively: those cases run in a child process with a 
 
 from __future__ import annotations
 
-import logging
 import os
 import subprocess
 import sys
@@ -15,22 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from robot.cli import main
-from tests.helpers import ROOT
+from tests.helpers import ROOT, cli
 
 
 def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    try:
-        code = main(args)
-    except SystemExit as exc:  # argparse: --help, --version, usage errors
-        code = int(exc.code or 0)
-    finally:
-        root = logging.getLogger()
-        for handler in list(root.handlers):
-            if getattr(handler, "_robotd", False):
-                root.removeHandler(handler)
-    out = capsys.readouterr()
-    return code, out.out, out.err
+    return cli(args, capsys)
 
 
 def test_version_prints_the_package_version(capsys: pytest.CaptureFixture[str]) -> None:

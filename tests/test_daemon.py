@@ -19,7 +19,7 @@ from robot.daemon import Daemon
 from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
 from services.export import read_ply
-from tests.helpers import robotd
+from tests.helpers import robotd, run_robotd
 from tests.viewer import protobuf_decoder, view
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,14 +37,7 @@ def test_robotd_run_on_the_emulated_robot_puts_every_point_on_the_true_surfaces(
         "[stream]\nenabled = false\n"
     )
     out = tmp_path / "out"
-    done = subprocess.run(
-        robotd(config, "run", "--once", "--out", str(out)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=ROOT,
-    )
+    done = run_robotd(robotd(config, "run", "--once", "--out", str(out)))
     assert done.returncode == 0, done.stderr[-2000:]
     assert "15 points, 0 failed steps" in done.stdout
     cloud = read_ply((out / "cloud.ply").read_bytes())

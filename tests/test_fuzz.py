@@ -19,28 +19,17 @@ from typing import Any
 import pytest
 
 from drivers.gps import NmeaDecoder, implausible
-from robot.cli import main
 from robot.config import Config, ConfigError, load_config
 from services.recording import Recorder, RecordingSettings, read_recording
+from tests.helpers import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "systemd" / "robotd.toml"
 
 
 def _run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    import logging
-
-    try:
-        code = main(args)
-    except SystemExit as exc:  # argparse
-        code = int(exc.code or 0)
-    finally:
-        # main() logs to this test's captured stderr; that stream closes with the test.
-        root = logging.getLogger()
-        for handler in list(root.handlers):
-            if getattr(handler, "_robotd", False):
-                root.removeHandler(handler)
-    return code, capsys.readouterr().err
+    code, _, err = cli(args, capsys)
+    return code, err
 
 
 # ------------------------------------------------------------------ configuration

@@ -21,7 +21,7 @@ import pytest
 
 from services.stream import LiveStream
 from services.stream_gate import ViewerLimits
-from tests.helpers import ROOT, daemon_under_systemd, raw_viewer, ws_frame
+from tests.helpers import ROOT, daemon_under_systemd, raw_viewer, run_robotd, ws_frame
 
 #: The publishing scenario, in a child process so that a deadlock is a failed test (the
 #: child is killed at the timeout) rather than a hung suite.
@@ -46,14 +46,7 @@ print("published", flush=True)
 
 def test_a_stalled_log_viewer_cannot_deadlock_publishing() -> None:
     """Failed before the fix: the process hung at the first "outbox ... full" line."""
-    done = subprocess.run(
-        [sys.executable, "-c", _FLOOD],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-        check=False,
-    )
+    done = run_robotd([sys.executable, "-c", _FLOOD])
     assert done.returncode == 0, done.stderr[-2000:]
     assert "published" in done.stdout
     assert "full" in done.stderr  # the SDK did drop for the stalled viewers
@@ -271,13 +264,8 @@ def test_a_failed_output_write_is_an_error_line_and_the_recording_keeps_its_foot
 
     blocker = tmp_path / "not-a-directory"
     blocker.write_text("a file where the output directory should be\n")
-    done = subprocess.run(
-        robotd(_small_run_config(tmp_path), "run", "--once", "--out", str(blocker / "out")),
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=ROOT,
+    done = run_robotd(
+        robotd(_small_run_config(tmp_path), "run", "--once", "--out", str(blocker / "out"))
     )
     assert done.returncode == 1, done.stderr[-2000:]
     assert "Traceback" not in done.stderr, done.stderr[-3000:]
