@@ -210,11 +210,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from robot.logs import setup_logging
 
     setup_logging(args.log_level, args.log_format)
+    from robot.daemon import StartError
+
     try:
         return _dispatch(args)
     except ConfigError as exc:
         print(f"robotd: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except StartError as exc:  # worth a restart later (the port may free), unlike a config
+        print(f"robotd: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
 

@@ -57,6 +57,10 @@ LAG_LOG_S = 0.1
 STUCK_AFTER_S = 2.0
 
 
+class StartError(RuntimeError):
+    """The daemon could not start (the message says what and why): nothing was left open."""
+
+
 @dataclass
 class MissionResult:
     points: list[SweepPoint] = field(default_factory=list)
@@ -234,6 +238,30 @@ class Daemon:
         )
         for service in (self.pose, self.sweeper, self.gps, self.gate):
             service.recorder = self.recorder
+
+    def _open_stream(self) -> None:
+        from services.stream import LiveStream
+        from services.stream_gate import ViewerLimits
+
+        s = self.config.stream
+        try:
+            self.stream = LiveStream(
+                s.host,
+                s.port,
+                allow_remote=s.allow_remote,
+                limits=ViewerLimits(
+                    max_viewers=s.max_viewers,
+                    max_inbound_bytes=s.max_inbound_kb * 1024,
+                    stalled_after_s=s.stalled_viewer_s,
+                ),
+                backlog_messages=s.backlog_messages,
+            )
+        except OSError as exc:
+            raise StartError(
+                f"stream: cannot listen on {s.host}:{s.port}: "
+                f"{exc.strerror or exc} (errno {exc.errno}); another robotd running?"
+            ) from None
+        self.result.stream_port = self.stream.port
 
     def _robot_moving(self) -> bool:
         """Whether the robot moves now or has moved since the previous camera frame."""
@@ -624,24 +652,9 @@ class Daemon:
                 loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
         start_sim = loop.time()
-        self._start_recording(loop)
         if self.stream_enabled:
-            from services.stream import LiveStream
-            from services.stream_gate import ViewerLimits
-
-            s = self.config.stream
-            self.stream = LiveStream(
-                s.host,
-                s.port,
-                allow_remote=s.allow_remote,
-                limits=ViewerLimits(
-                    max_viewers=s.max_viewers,
-                    max_inbound_bytes=s.max_inbound_kb * 1024,
-                    stalled_after_s=s.stalled_viewer_s,
-                ),
-                backlog_messages=s.backlog_messages,
-            )
-            self.result.stream_port = self.stream.port
+            self._open_stream()  # first: a port taken fails here, before anything is open
+        self._start_recording(loop)
         try:
             async with asyncio.TaskGroup() as group:
                 tasks = [

@@ -305,3 +305,22 @@ def test_sigterm_leaves_no_thread_tracebacks(tmp_path: Path) -> None:
         text = "".join(lines) + rest
         assert process.returncode == 0, text[-2000:]
         assert "Exception in thread" not in text and "Traceback" not in text, text[-3000:]
+
+
+def test_a_stream_port_already_taken_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    """A traceback before. Exit 1, not 2: unlike a bad configuration, a later restart can
+    succeed (another robotd holding the port has stopped)."""
+    from tests.helpers import robotd
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        config = tmp_path / "robotd.toml"
+        config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n[stream]\nport = {port}\n')
+        done = run_robotd(robotd(config, "run", "--once"))
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    (line,) = [x for x in done.stderr.splitlines() if x.startswith("robotd:")]
+    assert f"cannot listen on 127.0.0.1:{port}" in line and "errno 98" in line
+    assert not (tmp_path / "state" / "recordings").exists()  # nothing was opened
