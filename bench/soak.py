@@ -147,8 +147,13 @@ def wall_soak(minutes: float, sample_every_s: float = 30.0) -> dict[str, Any]:
         config = Path(tmp) / "robotd.toml"
         with socket_port() as port:
             pass
+        # A short sweep (259 steps, under a minute): what is measured after the warm-up is
+        # the daemon idle after its mission, mapping, streaming and recording.
         config.write_text(
-            f'[robot]\nstate_dir = "{tmp}/state"\n[urg]\nenabled = true\n[stream]\nport = {port}\n'
+            f'[robot]\nstate_dir = "{tmp}/state"\n[urg]\nenabled = true\n'
+            "[sweep]\npan_from_deg = -90\npan_to_deg = 90\npan_step_deg = 5\n"
+            "tilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 5\n"
+            f"[stream]\nport = {port}\n"
         )
         process = subprocess.Popen(
             [
