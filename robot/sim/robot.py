@@ -148,7 +148,7 @@ class SimRobot:
         self._last_step = timing.monotonic()
         self._last_moved = timing.monotonic()
         #: (time_s, x_m, y_m, yaw_rad) every 50 ms of simulated time: the ground truth.
-        self.truth = Thinned(4, 200_000)
+        self.truth = Thinned(4, 50_000)
         self.head_deg = [0.0, 0.0]
         self.head = HeadGeometry(
             pan_axis_m=(
@@ -243,7 +243,7 @@ class SimRobot:
         )
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self.person_pixels = Thinned(2, 200_000)
+        self.person_pixels = Thinned(2, 50_000)
         self._events: list[tuple[float, int, Callable[[], None]]] = []
         self._range_key: tuple[float, ...] = ()
         self._range_value = math.inf

@@ -65,8 +65,8 @@ def wrap(angle: float) -> float:
 class MapperStats:
     scans: int = 0
     #: Seconds per scan for the whole update (match + ray update + Eq. 1), thinned past
-    #: 100,000 scans (:class:`~services.history.Thinned`: the distribution is kept).
-    seconds: Thinned = field(default_factory=lambda: Thinned(1))
+    #: 50,000 scans (:class:`~services.history.Thinned`: the distribution is kept).
+    seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
 
     def seconds_array(self) -> Array:
         return self.seconds.array()[:, 0]
@@ -95,9 +95,9 @@ class Mapper:
         self.velocity: Pose = (0.0, 0.0, 0.0)
         #: Weight of the newest matched motion in the predicted velocity (1: no smoothing).
         self.velocity_gain = velocity_gain
-        #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 200,000 scans,
-        #: five and a half hours at 10 scans a second).
-        self.trajectory = Thinned(4, 200_000)
+        #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
+        #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
+        self.trajectory = Thinned(4, 50_000)
         self.stats = MapperStats()
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
