@@ -26,7 +26,10 @@ class Thinned:
             raise ValueError("capacity must be at least 2")
         self.width = width
         self.capacity = capacity
-        self._rows = np.empty((capacity, width), dtype=np.float64)
+        # Written through at once: the bound is paid when the series is made, not page by
+        # page over the hours it takes to fill (which a soak would read as growth).
+        self._rows = np.zeros((capacity, width), dtype=np.float64)
+        self._rows.fill(0.0)
         self._count = 0
         self._stride = 1
         self._offered = 0
