@@ -47,6 +47,8 @@ log = logging.getLogger("robotd.stream")
 MAX_HANDSHAKE_BYTES = 16 * 1024
 #: What the relay reads at a time, either way.
 CHUNK_BYTES = 64 * 1024
+#: A masked client close frame, status 1001 "going away" (RFC 6455 5.5.1, 7.4.1).
+_GOING_AWAY = bytes([0x88, 0x82, 0, 0, 0, 0]) + (1001).to_bytes(2, "big")
 #: Kernel receive buffer of each connection to the SDK: what a stalled viewer can leave in
 #: the kernel on the SDK's side before the SDK's own outbox starts dropping.
 UPSTREAM_RCVBUF_BYTES = 64 * 1024
@@ -87,6 +89,8 @@ class _InboundMeter:
         self._head = bytearray()
         self._skip = 0  # payload bytes of the current frame still to pass
         self._message_bytes = 0
+        #: The viewer sent a close frame (said goodbye itself).
+        self.closed = False
         self._tokens = 2.0 * limits.max_inbound_per_s
         self._refilled_s = time.monotonic()
 
@@ -138,6 +142,7 @@ class _InboundMeter:
         if opcode >= 0x8:  # close, ping, pong: at most 125 bytes, never fragmented
             if length > 125:
                 raise _Refused("oversize", f"control frame of {length} bytes")
+            self.closed = self.closed or opcode == 0x8
             return size, length
         self._message_bytes = length if opcode != 0 else self._message_bytes + length
         if self._message_bytes > self.limits.max_inbound_bytes:
@@ -256,7 +261,8 @@ class StreamGate:
                     sock.setsockopt(
                         socket.SOL_SOCKET, socket.SO_SNDBUF, self.limits.max_buffered_bytes
                     )
-            inbound = asyncio.ensure_future(self._inbound(reader, upstream))
+            meter = _InboundMeter(self.limits)
+            inbound = asyncio.ensure_future(self._inbound(reader, upstream, meter))
             outbound = asyncio.ensure_future(self._outbound(up_reader, writer))
             done, pending = await asyncio.wait(
                 {inbound, outbound}, return_when=asyncio.FIRST_COMPLETED
@@ -268,13 +274,20 @@ class StreamGate:
                 if isinstance(reason, _Refused):
                     self.counts[reason.kind] += 1
                     log.warning("viewer dropped peer=%s reason=%s", peer, reason)
-        except OSError as exc:
+            if meter.handshake_done and not meter.closed:
+                # The viewer vanished without a close frame: say goodbye to the SDK on its
+                # behalf (1001 going away), or the SDK logs every such end as an error.
+                with contextlib.suppress(OSError):
+                    upstream.write(_GOING_AWAY)
+                    async with asyncio.timeout(0.5):
+                        await upstream.drain()
+        except (OSError, TimeoutError) as exc:
             log.warning("viewer relay failed peer=%s error=%s", peer, exc)
         finally:
             self._connections.discard(writer)
             writer.transport.abort()
             if upstream is not None:
-                upstream.transport.abort()
+                upstream.close()  # a FIN after what was written, not a reset
 
     async def _connect_upstream(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -288,8 +301,9 @@ class StreamGate:
             raise
         return await asyncio.open_connection(sock=sock, limit=CHUNK_BYTES)
 
-    async def _inbound(self, reader: asyncio.StreamReader, upstream: asyncio.StreamWriter) -> None:
-        meter = _InboundMeter(self.limits)
+    async def _inbound(
+        self, reader: asyncio.StreamReader, upstream: asyncio.StreamWriter, meter: _InboundMeter
+    ) -> None:
         while data := await reader.read(CHUNK_BYTES):
             meter.feed(data)
             upstream.write(data)
