@@ -48,7 +48,7 @@ class UrgEmulator(PtyDevice):
         self.silent = False
         self.garbage = b""
         #: The latest commands received, in order (bounded: a daemon polls for days).
-        self.commands: deque[bytes] = deque(maxlen=10_000)
+        self.commands: deque[bytes] = deque(maxlen=1_000)
         self.time_ms = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="urg-emulator", daemon=True)
