@@ -8,7 +8,8 @@ rate does not follow the core clock. Default 9600 8N1, one fix per second.
 
 :class:`NmeaDecoder` is pure: raw byte chunks in, :class:`GpsFix` out, and counters of
 what was rejected and why. It handles what real ports deliver: boot garbage before ``$``,
-non-ASCII bytes from a wrong baud rate, u-blox UBX binary mixed in, sentences truncated or glued together, bad checksums, and
+non-ASCII bytes from a wrong baud rate, u-blox UBX binary mixed in, sentences truncated or
+glued together, bad checksums, and
 NMEA 4.1 RMC sentences whose nav-status field makes pynmea2 call a good fix invalid.
 Nothing is raised to the caller.
 
@@ -144,6 +145,11 @@ class NmeaDecoder:
             # for ddmm.mmmm), OverflowError (satellites "1e400"), TypeError or others.
             self.counters["bad_field"] += 1
             return None
+        return self._accepted(fix)
+
+    def _accepted(self, fix: GpsFix | None) -> GpsFix | None:
+        """``fix`` if every field is possible (counted as a fix), else None (counted by the
+        field that is not)."""
         if fix is None:
             return None
         problem = implausible(fix)
@@ -214,15 +220,8 @@ class NmeaDecoder:
     def flush(self) -> list[GpsFix]:
         """End of stream: the fix held back from an RMC-only receiver, if any."""
         held, self._held_rmc_fix = self._held_rmc_fix, None
-        fix = self._release(held)
-        if fix is None:
-            return []
-        problem = implausible(fix)
-        if problem:
-            self.counters[f"implausible_{problem}"] += 1
-            return []
-        self.counters["fixes"] += 1
-        return [fix]
+        fix = self._accepted(self._release(held))
+        return [fix] if fix is not None else []
 
 
 def decode_fixes(chunks: Iterable[bytes]) -> Iterator[GpsFix]:
@@ -278,6 +277,8 @@ def _naive_time(value: dt.time) -> dt.time:
 #: receivers report up to about 40); speed: faster than any ground robot can be is a
 #: glitch; dates: the years a two-digit NMEA year maps to that GPS has existed in.
 LIMITS = {
+    "latitude": (-90.0, 90.0),
+    "longitude": (-180.0, 180.0),
     "altitude": (-500.0, 50_000.0),
     "hdop": (0.0, 99.99),
     "satellites": (0, 99),
@@ -289,11 +290,9 @@ FIRST_YEAR, LAST_YEAR = 1980, 2079
 
 def implausible(fix: GpsFix) -> str:
     """The first field of ``fix`` that no real fix can hold ("" when all are possible)."""
-    if not (math.isfinite(fix.latitude_deg) and -90.0 <= fix.latitude_deg <= 90.0):
-        return "latitude"
-    if not (math.isfinite(fix.longitude_deg) and -180.0 <= fix.longitude_deg <= 180.0):
-        return "longitude"
     for name, value in (
+        ("latitude", fix.latitude_deg),
+        ("longitude", fix.longitude_deg),
         ("altitude", fix.altitude_m),
         ("hdop", fix.hdop),
         ("satellites", fix.satellites),
@@ -301,7 +300,8 @@ def implausible(fix: GpsFix) -> str:
         ("course", fix.course_deg),
     ):
         lo, hi = LIMITS[name]
-        # "not inside" so that NaN, which compares false with everything, is caught.
+        # "not inside" so that NaN, which compares false with everything, is caught (and
+        # infinity is outside every range).
         if value is not None and not (lo <= value <= hi):
             return name
     if fix.date_utc is not None and not FIRST_YEAR <= fix.date_utc.year <= LAST_YEAR:

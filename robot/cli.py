@@ -199,10 +199,9 @@ _OUT_HELP = "output directory (default: a new ./robotd-out/<command>-<time>/)"
 
 def _out_dir(args: argparse.Namespace) -> Path:
     """--out, or a new timestamped directory under ./robotd-out/ (never into . itself)."""
-    if args.out:
-        return Path(args.out)
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("robotd-out") / f"{args.command}-{stamp}"
+    from services.export import default_out_dir
+
+    return Path(args.out) if args.out else default_out_dir(args.command)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -360,7 +359,6 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _run_daemon(config: Config, robot: Any, args: argparse.Namespace) -> int:
     import asyncio
-    import datetime as dt
 
     from robot.daemon import Daemon
     from robot.hardware import state_directory

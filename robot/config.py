@@ -431,7 +431,7 @@ def _read_small_file(path: Path, name: str) -> bytes:
             raw: bytes = stream.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(name, "", "no such file") from None
-    except IsADirectoryError:
+    except IsADirectoryError:  # os.open takes a directory; the file object refuses it
         raise ConfigError(name, "", "not a regular file (a directory)") from None
     except OSError as exc:
         raise ConfigError(name, "", f"cannot read: {exc.strerror or exc}") from None
@@ -524,16 +524,12 @@ def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str,
             raise ConfigError(
                 file, key, f"expected a number{_range_text(meta)}, got {_short(value)}"
             )
-        try:
-            number = float(value)
-        except OverflowError:  # an integer beyond any float
-            number = math.inf
-        if not math.isfinite(number):
+        if not _finite(value):
             raise ConfigError(
                 file, key, f"expected a finite number{_range_text(meta)}, got {_short(value)}"
             )
-        _check_range(number, file, key, meta)
-        return number
+        _check_range(float(value), file, key, meta)
+        return float(value)
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(file, key, f"expected a string, got {_short(value)}")
@@ -599,7 +595,7 @@ def _short(value: Any, limit: int = 80) -> str:
 
 def _shown_key(key: str) -> str:
     """A key as the one error line can show it: control characters and quotes escaped."""
-    if key.isidentifier() or all(c.isalnum() or c in "_-" for c in key):
+    if all(c.isalnum() or c in "_-" for c in key):
         return key
     return repr(key)
 

@@ -358,15 +358,14 @@ class Daemon:
             job = await self._output_job()
             written = await off_loop(job)
         except OSError as exc:
-            self.result.output_error = (
-                f"{exc.strerror or exc} (errno {exc.errno}) path={exc.filename or self.out_dir}"
-            )
+            error, where = exc.strerror or exc, exc.filename or self.out_dir
+            self.result.output_error = f"{error} (errno {exc.errno}) path={where}"
             log.error(
                 "outputs not written dir=%s error=%s errno=%s path=%s",
                 self.out_dir,
-                exc.strerror or exc,
+                error,
                 exc.errno,
-                exc.filename or self.out_dir,
+                where,
             )
             return []
         self.result.output_error = ""
@@ -396,7 +395,7 @@ class Daemon:
 
     async def _watch_loop(self) -> None:
         """The loop-lag monitor: a probe that should wake after LAG_PROBE_S wakes late by as
-        long as something held the loop. (The simulator's loop measures its own passes
+        long as something held the loop. (The simulator's loop times each of its callbacks
         instead, see :attr:`loop_lag_s`: a probe task would reorder a simulated run.)"""
         last = time.monotonic()
         while True:
@@ -450,10 +449,14 @@ class Daemon:
             f"recording {s['recording']}, viewers {s['viewers']}, loop lag max {s['worst_loop_lag_ms']:.0f} ms"
         )
 
+    def _stuck_workers(self, longer_than_s: float) -> list[str]:
+        """The workers in one call for longer than ``longer_than_s``."""
+        now = time.monotonic()
+        return [w.name for w in self.workers if w.stuck_for(now) > longer_than_s]
+
     def making_progress(self, period_s: float) -> bool:
         """For the watchdog: the loop runs, and no bus worker is stuck in one call."""
-        now = time.monotonic()
-        stuck = [w.name for w in self.workers if w.stuck_for(now) > 2 * period_s]
+        stuck = self._stuck_workers(2 * period_s)
         if stuck:
             log.error("watchdog withheld: worker stuck workers=%s", ",".join(stuck))
         return not stuck
@@ -472,8 +475,7 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         done, total = self.sweeper.progress
-        now = time.monotonic()
-        stuck = [w.name for w in self.workers if w.stuck_for(now) > STUCK_AFTER_S]
+        stuck = self._stuck_workers(STUCK_AFTER_S)
         errors = sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0
         gate = self.gate.gate
         return {

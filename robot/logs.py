@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import IO, Literal
 
 #: logging level -> syslog priority (sd-daemon(3)).
@@ -104,6 +105,14 @@ def _typed(value: str) -> object:
     return value
 
 
+@dataclass(slots=True)
+class _Seen:
+    """When the first of alike records passed, and how many were held back since."""
+
+    first_s: float
+    held: int = 0
+
+
 class RateLimitFilter(logging.Filter):
     """Lets the first of alike records through per interval, counts the rest.
 
@@ -122,7 +131,7 @@ class RateLimitFilter(logging.Filter):
         super().__init__()
         self.interval_s = interval_s
         self.max_keys = max_keys
-        self._seen: OrderedDict[tuple[object, ...], list[float | int]] = OrderedDict()
+        self._seen: OrderedDict[tuple[object, ...], _Seen] = OrderedDict()
         self._lock = threading.Lock()
 
     @staticmethod
@@ -150,16 +159,15 @@ class RateLimitFilter(logging.Filter):
         with self._lock:
             entry = self._seen.get(key)
             if entry is None:
-                self._seen[key] = [now, 0]
+                self._seen[key] = _Seen(now)
                 if len(self._seen) > self.max_keys:
                     self._seen.popitem(last=False)
                 return True
             self._seen.move_to_end(key)
-            if now - float(entry[0]) < self.interval_s:
-                entry[1] = int(entry[1]) + 1
+            if now - entry.first_s < self.interval_s:
+                entry.held += 1
                 return False
-            held = int(entry[1])
-            entry[0], entry[1] = now, 0
+            held, entry.first_s, entry.held = entry.held, now, 0
         if held:
             record.msg = f"{record.getMessage()} repeated={held}"
             record.args = None

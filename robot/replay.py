@@ -63,10 +63,10 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         raise FileNotFoundError(f"{path}: no such recording")
     try:
         readback = read_recording(path)
-    except (NotARecording, OSError) as exc:
-        raise ReplayError(
-            str(exc) if isinstance(exc, NotARecording) else f"{path}: {exc}"
-        ) from None
+    except NotARecording as exc:
+        raise ReplayError(str(exc)) from None
+    except OSError as exc:
+        raise ReplayError(f"{path}: {exc}") from None
     messages = readback.messages
     if not messages or messages[0].topic != "/robotd/config":
         raise ReplayError(f"{path}: not a robotd recording (no /robotd/config first)")

@@ -13,6 +13,7 @@ A power cut while writing leaves the previous file whole, never a torn one.
 
 from __future__ import annotations
 
+import datetime as dt
 import io
 import json
 import os
@@ -41,6 +42,11 @@ PLY_RECORD = np.dtype(
         ("station", "u1"),
     ]
 )
+
+
+def default_out_dir(name: str) -> Path:
+    """Where outputs go without ``--out``: a new ``./robotd-out/<name>-<time>/``."""
+    return Path("robotd-out") / f"{name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
 def _process_umask() -> int:

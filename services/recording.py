@@ -287,9 +287,10 @@ class Recorder:
                     continue
                 try:
                     os.fsync(file.fileno())
-                except (OSError, ValueError) as exc:  # ValueError: closed meanwhile
-                    if isinstance(exc, OSError):
-                        self._sync_error = exc
+                except OSError as exc:
+                    self._sync_error = exc
+                except ValueError:  # closed meanwhile: nothing left to sync
+                    pass
 
     def flush(self) -> None:
         try:

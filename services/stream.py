@@ -302,15 +302,11 @@ class LiveStream:
     def publish_status(self, status: dict[str, Any], stamp_ns: int) -> None:
         self.status.log(status, log_time=stamp_ns)
 
-    def publish_logs(self) -> int:
-        """Send the queued log lines (call from the event loop); returns how many."""
-        sent = 0
+    def publish_logs(self) -> None:
+        """Send the queued log lines (call from the event loop)."""
         pending = self.handler.pending
         while pending:
-            try:
-                record = pending.popleft()
-            except IndexError:  # emptied by a concurrent drain
-                break
+            record = pending.popleft()  # the loop is the only consumer: never empty here
             ns = int(record.created * 1e9)
             self.logs.log(
                 Log(
@@ -323,8 +319,6 @@ class LiveStream:
                 ),
                 log_time=ns,
             )
-            sent += 1
-        return sent
 
     def close(self) -> None:
         """Cut every viewer and stop the server; returns within a few seconds whatever the

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import datetime as dt
 import json
 import logging
 import math
@@ -30,7 +29,7 @@ from robot.progress import Progress
 from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot
 from robot.sim.scenarios import Scenario, scenario
-from services.export import atomic_write
+from services.export import atomic_write, default_out_dir
 from services.mapping.files import wall_agreement
 
 log = logging.getLogger("robotd.sim")
@@ -62,10 +61,6 @@ def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, se
         ),
         f"scenario {chosen.name}",
     )
-
-
-def default_out_dir(name: str) -> Path:
-    return Path("robotd-out") / f"{name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
 def run_sim(
