@@ -74,21 +74,21 @@ class Pipeline:
         stamp = time.monotonic_ns()
         x, y, z = (float(v) for v in world)
         point = SweepPoint(
-            stamp,
-            1,
-            self.step,
-            pan,
-            tilt,
-            tuple(good),
-            distance,
-            x,
-            y,
-            z,
-            0.5,
-            0.2,
-            0.3,
-            stamp,
-            stamp,
+            stamp_ns=stamp,
+            station=1,
+            step=self.step,
+            pan_deg=pan,
+            tilt_deg=tilt,
+            samples_m=tuple(good),
+            range_m=distance,
+            x_m=x,
+            y_m=y,
+            z_m=z,
+            pose_x_m=0.5,
+            pose_y_m=0.2,
+            pose_yaw_rad=0.3,
+            first_sample_ns=stamp,
+            last_sample_ns=stamp,
         )
         self.step += 1
         self.batch.append(point)

@@ -201,10 +201,8 @@ class Compass:
         return heading_deg(field.x_ut, field.y_ut, self.calibration, self.declination_deg)
 
     def _bus_error(self, exc: OSError, doing: str) -> BusError:
-        return BusError(
-            f"{self.chip} at {self.address:#04x}: {doing} failed (errno {exc.errno})",
-            errno=exc.errno,
-            part="compass",
+        return BusError.from_oserror(
+            exc, f"{self.chip} at {self.address:#04x}: {doing} failed", part="compass"
         )
 
 

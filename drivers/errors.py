@@ -51,3 +51,10 @@ class BusError(SensorError, OSError):
         SensorError.__init__(self, message, part=part)
         self.errno = errno
         self.retryable = errno in RETRYABLE_ERRNOS
+
+    @classmethod
+    def from_oserror(cls, exc: OSError, doing: str, *, part: str) -> BusError:
+        """``doing`` (for example "LIDAR-Lite at 0x62: configure failed") with the kernel's
+        errno and its name appended; raise it ``from exc``."""
+        name = _errno.errorcode.get(exc.errno or 0, "unknown")
+        return cls(f"{doing} (errno {exc.errno} {name})", errno=exc.errno, part=part)

@@ -40,8 +40,10 @@ from __future__ import annotations
 import errno as errno_codes
 import threading
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from enum import Enum
 from typing import Any, TypeVar
 
 from smbus2 import i2c_msg
@@ -107,13 +109,27 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+class ReadingProblem(Enum):
+    """Why a measurement has no distance."""
+
+    #: STATUS says no usable return: nothing in range, or too dark a target (the sky).
+    INVALID_SIGNAL = "invalid signal"
+    #: STATUS reports a processing error in the sensor.
+    PROCESS_ERROR = "process error"
+    #: STATUS's health bit is clear (the self-check failed, or the supply sags).
+    NOT_HEALTHY = "not healthy"
+    #: The bus transfers failed after every retry: the sensor did not answer.
+    BUS_ERROR = "bus error"
+
+
 @dataclass(frozen=True, slots=True)
 class LidarReading:
     """One measurement.
 
-    ``distance_m`` is None when the measurement is not usable; ``reason`` then says why
-    (``"invalid signal"``, ``"process error"``, ``"not healthy"``, ``"bus error errno=121"``).
-    ``status`` is the raw STATUS byte (-1 when it could not be read).
+    ``distance_m`` is None when the measurement is not usable; ``problem`` then says why
+    (with ``errno`` for a bus error), and ``reason`` says it in words (``"invalid signal"``,
+    ``"bus error errno=121"``). ``status`` is the raw STATUS byte (-1 when it could not be
+    read).
     """
 
     stamp_ns: int
@@ -121,11 +137,32 @@ class LidarReading:
     signal_strength: int
     status: int
     bias_corrected: bool
-    reason: str = ""
+    problem: ReadingProblem | None = None
+    errno: int | None = None
 
     @property
     def ok(self) -> bool:
         return self.distance_m is not None
+
+    @property
+    def answered(self) -> bool:
+        """Whether the sensor answered at all (a reading of the sky did; a bus error not)."""
+        return self.problem is not ReadingProblem.BUS_ERROR
+
+    @property
+    def reason(self) -> str:
+        if self.problem is ReadingProblem.BUS_ERROR:
+            return f"bus error errno={self.errno}"
+        return self.problem.value if self.problem is not None else ""
+
+
+def _preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown LIDAR-Lite preset {name!r}; expected one of {sorted(PRESETS)}"
+        ) from None
 
 
 class _RetriesExhausted(Exception):
@@ -169,10 +206,7 @@ class LidarLiteV3:
         lock: threading.Lock | threading.RLock | None = None,
         timing: Timing = SYSTEM,
     ) -> None:
-        if preset not in PRESETS:
-            raise ValueError(
-                f"unknown LIDAR-Lite preset {preset!r}; expected one of {sorted(PRESETS)}"
-            )
+        _preset(preset)
         if not 0x03 <= address <= 0x77:
             raise ValueError(f"I2C address {address:#04x} outside 0x03..0x77")
         if bias_every < 1:
@@ -254,14 +288,28 @@ class LidarLiteV3:
         high, low = self._read_block(register, 2)
         return high, low
 
-    def _bus_error(self, exc: _RetriesExhausted, doing: str) -> BusError:
-        name = errno_codes.errorcode.get(exc.errno or 0, "unknown")
-        return BusError(
-            f"LIDAR-Lite at {self.address:#04x}: {doing} failed after {self.retries + 1} attempts "
-            f"(errno {exc.errno} {name})",
-            errno=exc.errno,
-            part="lidar",
-        )
+    @contextmanager
+    def _transaction(self, doing: str, *, absent: bool = False) -> Iterator[None]:
+        """Hold the bus for a sequence of transfers; retries run out -> :class:`BusError`
+        saying what was being done (or :class:`SensorNotFound` for ``absent`` lookups when
+        nothing acknowledged at all)."""
+        with self._lock:
+            try:
+                yield
+            except _RetriesExhausted as exc:
+                cause = (
+                    exc.__cause__ if isinstance(exc.__cause__, OSError) else OSError(exc.errno, "")
+                )
+                if absent and exc.errno == errno_codes.EREMOTEIO:
+                    raise SensorNotFound(
+                        f"no LIDAR-Lite answers at {self.address:#04x} (errno 121)", part="lidar"
+                    ) from exc
+                raise BusError.from_oserror(
+                    cause,
+                    f"LIDAR-Lite at {self.address:#04x}: {doing} failed after "
+                    f"{self.retries + 1} attempts",
+                    part="lidar",
+                ) from exc
 
     # ----------------------------------------------------------------- public API
 
@@ -276,47 +324,32 @@ class LidarLiteV3:
                 self._bus.write_byte_data(self.address, ACQ_COMMAND, CMD_RESET)
             except OSError as exc:
                 if exc.errno not in RETRYABLE_ERRNOS:
-                    raise self._bus_error(_RetriesExhausted(exc.errno), "reset") from exc
+                    raise BusError.from_oserror(
+                        exc, f"LIDAR-Lite at {self.address:#04x}: reset failed", part="lidar"
+                    ) from exc
             self.timing.sleep(RESET_SETTLE_S)
             self.measurements = 0
 
     def configure(self, preset: str | None = None) -> None:
         """Write a named preset (:data:`PRESETS`) to the acquisition registers."""
         name = preset or self.preset
-        if name not in PRESETS:
-            raise ValueError(
-                f"unknown LIDAR-Lite preset {name!r}; expected one of {sorted(PRESETS)}"
-            )
-        values = PRESETS[name]
-        with self._lock:
-            try:
-                self._write(SIG_COUNT_VAL, values.sig_count_val)
-                self._write(ACQ_CONFIG_REG, values.acq_config)
-                self._write(THRESHOLD_BYPASS, values.threshold_bypass)
-                self._write(REF_COUNT_VAL, values.ref_count_val)
-            except _RetriesExhausted as exc:
-                raise self._bus_error(exc, f"configure {name}") from exc
+        values = _preset(name)
+        with self._transaction(f"configure {name}"):
+            self._write(SIG_COUNT_VAL, values.sig_count_val)
+            self._write(ACQ_CONFIG_REG, values.acq_config)
+            self._write(THRESHOLD_BYPASS, values.threshold_bypass)
+            self._write(REF_COUNT_VAL, values.ref_count_val)
         self.preset = name
 
     def read_status(self) -> int:
         """The raw STATUS byte."""
-        with self._lock:
-            try:
-                return self._read_byte(STATUS)
-            except _RetriesExhausted as exc:
-                raise self._bus_error(exc, "STATUS read") from exc
+        with self._transaction("STATUS read"):
+            return self._read_byte(STATUS)
 
     def unit_id(self) -> int:
         """The unit's 16-bit serial number; raises :class:`SensorNotFound` if nothing answers."""
-        with self._lock:
-            try:
-                high, low = self._read_two(UNIT_ID_HIGH)
-            except _RetriesExhausted as exc:
-                if exc.errno == errno_codes.EREMOTEIO:
-                    raise SensorNotFound(
-                        f"no LIDAR-Lite answers at {self.address:#04x} (errno 121)", part="lidar"
-                    ) from exc
-                raise self._bus_error(exc, "unit id read") from exc
+        with self._transaction("unit id read", absent=True):
+            high, low = self._read_two(UNIT_ID_HIGH)
         return (high << 8) | low
 
     def measure(self) -> LidarReading:
@@ -333,14 +366,14 @@ class LidarLiteV3:
             try:
                 self._write(ACQ_COMMAND, command)
                 status = self._wait_not_busy()
-                reason = _status_problem(status)
-                if reason:
-                    return self._failed(bias, reason, status)
+                problem = _status_problem(status)
+                if problem is not None:
+                    return self._failed(bias, problem, status)
                 # SIGNAL_STRENGTH (0x0e) and the distance (0x0f, 0x10) are contiguous: one
                 # pointer write and one 3-byte auto-increment read fetch all three.
                 strength, high, low = self._read_block(SIGNAL_STRENGTH, 3)
             except _RetriesExhausted as exc:
-                return self._failed(bias, f"bus error errno={exc.errno}", -1)
+                return self._failed(bias, ReadingProblem.BUS_ERROR, -1, exc.errno)
         self.consecutive_failures = 0
         return LidarReading(
             stamp_ns=monotonic_ns(self.timing),
@@ -370,25 +403,29 @@ class LidarLiteV3:
             if self.poll_interval_s:
                 self.timing.sleep(self.poll_interval_s)
 
-    def _failed(self, bias: bool, reason: str, status: int) -> LidarReading:
-        self.consecutive_failures += 1
-        self.failures[reason] += 1
-        return LidarReading(
+    def _failed(
+        self, bias: bool, problem: ReadingProblem, status: int, errno: int | None = None
+    ) -> LidarReading:
+        reading = LidarReading(
             stamp_ns=monotonic_ns(self.timing),
             distance_m=None,
             signal_strength=0,
             status=status,
             bias_corrected=bias,
-            reason=reason,
+            problem=problem,
+            errno=errno,
         )
+        self.consecutive_failures += 1
+        self.failures[reading.reason] += 1
+        return reading
 
 
-def _status_problem(status: int) -> str:
-    """Why a STATUS byte makes the measurement unusable, or "" if it is fine."""
+def _status_problem(status: int) -> ReadingProblem | None:
+    """Why a STATUS byte makes the measurement unusable, or None if it is fine."""
     if status & STATUS_PROCESS_ERROR:
-        return "process error"
+        return ReadingProblem.PROCESS_ERROR
     if status & STATUS_INVALID_SIGNAL:
-        return "invalid signal"
+        return ReadingProblem.INVALID_SIGNAL
     if not status & STATUS_HEALTHY:
-        return "not healthy"
-    return ""
+        return ReadingProblem.NOT_HEALTHY
+    return None

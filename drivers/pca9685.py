@@ -65,10 +65,8 @@ class PCA9685:
                     (old & ~MODE1_SLEEP & 0x7F) | MODE1_RESTART | MODE1_AUTO_INCREMENT,
                 )
             except OSError as exc:
-                raise BusError(
-                    f"PCA9685 at {self.address:#04x}: configure failed (errno {exc.errno})",
-                    errno=exc.errno,
-                    part="servo",
+                raise BusError.from_oserror(
+                    exc, f"PCA9685 at {self.address:#04x}: configure failed", part="servo"
                 ) from exc
 
     def _write_channel(self, channel: int, on: int, off: int) -> None:
@@ -79,10 +77,8 @@ class PCA9685:
             try:
                 self._bus.write_i2c_block_data(self.address, LED0_ON_L + 4 * channel, data)
             except OSError as exc:
-                raise BusError(
-                    f"PCA9685 channel {channel}: write failed (errno {exc.errno})",
-                    errno=exc.errno,
-                    part="servo",
+                raise BusError.from_oserror(
+                    exc, f"PCA9685 channel {channel}: write failed", part="servo"
                 ) from exc
 
     def set_pulse_us(self, channel: int, pulse_us: float) -> None:

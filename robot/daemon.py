@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import signal
 import time
 from collections.abc import Callable
@@ -26,30 +25,28 @@ from typing import Any
 
 from drivers.errors import SensorError
 from robot.config import Config, to_toml
-from robot.hardware import Robot, calibration_path, state_directory
+from robot.hardware import Robot, state_directory
+from robot.mission import Mission
 from robot.notify import Notifier, watchdog_period_s
-from services.export import distance_colours, write_session
+from services.export import write_session
 from services.filters import RangeFilter, make_filter
 from services.geo import GeoAnchor
 from services.geometry import HeadGeometry
 from services.gps_service import GpsService
-from services.mapping.files import occupancy_percent, write_map
-from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
+from services.mapping.files import write_map
+from services.mapping.live import LiveMapping
 from services.messages import SweepPoint
 from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
 from services.obstacles import ObstacleGuard
+from services.points import COLOUR_RANGE_M, PointStore
 from services.pose import PoseService
-from services.recording import NullRecorder, Recorder, RecordingSettings, enospc_opener
-from services.sweep import Navigator, SweepPattern, SweepService
+from services.recording import NullRecorder, Recorder, RecordingSettings
+from services.sweep import SweepService
 from services.workers import DeviceWorker, off_loop
 
 log = logging.getLogger("robotd.daemon")
 
-#: Colour scale of the cloud: 0 m blue .. this many metres red.
-COLOUR_RANGE_M = 8.0
-#: Wait at a station before sweeping: five stationary compass time constants.
-HEADING_SETTLE_S = 1.5
 #: How often the loop-lag monitor looks, and the stall it logs.
 LAG_PROBE_S = 0.05
 LAG_LOG_S = 0.1
@@ -91,6 +88,18 @@ def range_filter(config: Config) -> RangeFilter:
     return make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha)
 
 
+def _motion_gate(config: Config) -> MotionGate | None:
+    m = config.motion
+    if not m.enabled:
+        return None
+    return MotionGate(
+        MotionDetector(threshold=m.threshold, min_area_px=m.min_area_px),
+        pause_after_frames=m.pause_after_frames,
+        resume_after_s=m.resume_after_s,
+        on_unknown=m.on_camera_failure,
+    )
+
+
 def head_geometry(config: Config) -> HeadGeometry:
     h = config.head
     return HeadGeometry(
@@ -101,7 +110,8 @@ def head_geometry(config: Config) -> HeadGeometry:
 
 
 class Daemon:
-    """Everything robotd runs, for one robot (real, emulated or simulated)."""
+    """Everything robotd runs, for one robot (real, emulated or simulated): the services
+    wired to their buses, the mission, and their life from start to shutdown."""
 
     def __init__(
         self,
@@ -115,22 +125,17 @@ class Daemon:
         self.config = config
         self.robot = robot
         self.out_dir = out_dir
-        self.inline = inline
         self.stream_enabled = config.stream.enabled if stream is None else stream
+        # One worker per bus: a wedged bus blocks its own worker, nothing else.
         self.i2c = DeviceWorker("i2c", inline=inline)
-        self.gpio = DeviceWorker("ultrasonic", inline=inline, timeout_s=2.0)
-        self.serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
-        self.camera_worker = DeviceWorker("camera", inline=inline, timeout_s=15.0)
+        gpio = DeviceWorker("ultrasonic", inline=inline, timeout_s=2.0)
+        serial = DeviceWorker("gps", inline=inline, timeout_s=5.0)
+        camera = DeviceWorker("camera", inline=inline, timeout_s=15.0)
         self.urg_worker = DeviceWorker("urg", inline=inline, timeout_s=2.0)
-        #: Scan matching and map updates: milliseconds a scan, more when the grid grows or a
-        #: station's ring is matched, so never on the loop. One thread owns the maps: the
-        #: pictures and the published grid are taken from them on it too.
-        self.mapping = DeviceWorker("mapping", inline=inline, timeout_s=30.0)
-        #: Every worker: the watchdog watches them all, shutdown stops them all.
-        self.workers = (
-            self.i2c, self.gpio, self.serial, self.camera_worker, self.urg_worker, self.mapping
-        )  # fmt: skip
-        enc = config.encoders
+        mapping = DeviceWorker("mapping", inline=inline, timeout_s=30.0)
+        #: Every worker: the watchdog and STATUS watch them all, shutdown stops them all.
+        self.workers = (self.i2c, gpio, serial, camera, self.urg_worker, mapping)
+        enc, us, m = config.encoders, config.ultrasonic, config.motion
         self.pose = PoseService(
             robot.left_encoder,
             robot.right_encoder,
@@ -139,79 +144,49 @@ class Daemon:
             metres_per_tick=enc.metres_per_tick,
             track_width_m=enc.track_width_m,
         )
-        us = config.ultrasonic
         self.guard = ObstacleGuard(
             robot.drive,
             robot.ultrasonics,
             {"front": us.stop_front_m, "left": us.stop_left_m, "right": us.stop_right_m},
-            self.gpio,
+            gpio,
             max_speed=config.motors.max_speed,
-        )
-        m = config.motion
-        gate = (
-            MotionGate(
-                MotionDetector(threshold=m.threshold, min_area_px=m.min_area_px),
-                pause_after_frames=m.pause_after_frames,
-                resume_after_s=m.resume_after_s,
-                on_unknown=m.on_camera_failure,
-            )
-            if m.enabled
-            else None
         )
         self.gate = MotionGateService(
             robot.camera if m.enabled else None,
-            gate,
-            self.camera_worker,
+            _motion_gate(config),
+            camera,
             frames_per_s=m.frames_per_s,
             robot_moving=self._robot_moving,
         )
-        self.gps = GpsService(robot.gps, self.serial, self.pose)
-        sw = config.sweep
-        self.pattern = SweepPattern(
-            sw.pan_from_deg,
-            sw.pan_to_deg,
-            sw.pan_step_deg,
-            sw.tilt_from_deg,
-            sw.tilt_to_deg,
-            sw.tilt_step_deg,
-            sw.samples,
-        )
-        self.sweeper = SweepService(
-            robot.lidar,
-            robot.pan,
-            robot.tilt,
-            self.i2c,
-            self.pose,
-            self.gate,
-            range_filter(config),
-            head_geometry(config),
-            self._emit,
-            release_when_idle=config.servos.release_when_idle,
-        )
-        self.navigator = Navigator(
-            self.pose, self.guard, drive_speed=sw.drive_speed, turn_speed=sw.turn_speed
-        )
+        self.gps = GpsService(robot.gps, serial, self.pose)
+        self.points = PointStore()
+        self.maps = LiveMapping(mapping, (config.urg.x_m, config.urg.y_m))
+        sweeper = None
+        if robot.lidar is not None and robot.pan is not None and robot.tilt is not None:
+            sweeper = SweepService(
+                robot.lidar,
+                robot.pan,
+                robot.tilt,
+                self.i2c,
+                self.pose,
+                self.gate,
+                range_filter(config),
+                head_geometry(config),
+                self.points.emit,
+                release_when_idle=config.servos.release_when_idle,
+            )
+        self.mission = Mission(
+            config, robot, self.i2c, self.pose, self.guard, sweeper, self.points, self.maps,
+            self.write_outputs,
+        )  # fmt: skip
         self.stream: Any = None
+        self.recorder: Recorder | NullRecorder = NullRecorder()
         self.result = MissionResult()
-        self._batch: list[SweepPoint] = []
         self._started_wall = time.monotonic()
         self._fixes_published = 0
         self._moves_seen = 0
-        self._index: dict[tuple[int, int], int] = {}
-        self._last_flush_ns = 0
-        self.recorder: Recorder | NullRecorder = NullRecorder()
-        #: The 2D map of the sweep's horizontal ring, matched station by station.
-        self.station_map = StationMapper()
-        #: The 2D map of the URG-04LX, matched with every scan (when there is one).
-        self.urg_map = RobotScanMapper((config.urg.x_m, config.urg.y_m))
-        self.urg_failures = 0
-        #: Set once the compass is calibrated (or needs no calibration): before that the
-        #: heading can be tens of degrees off, and scans put into the map would stay there.
-        self.heading_trusted = asyncio.Event()
         #: The longest the event loop was away, in seconds (the loop-lag monitor).
         self.worst_loop_lag_s = 0.0
-        #: Set once a finished mission's cloud is written and let go (idle until stopped).
-        self._released = False
         #: Set when the mission has ended (done, failed or cancelled).
         self.mission_done = asyncio.Event()
 
@@ -220,9 +195,6 @@ class Daemon:
         r = self.config.recording
         if not r.enabled:
             return
-        opener = None
-        if self.config.emulated and "recording.disk_full" in self.config.emulation.faults:
-            opener = enospc_opener(64 * 1024)  # the disk fills after 64 kB
         self.recorder = Recorder(
             RecordingSettings(
                 state_directory(self.config) / "recordings",
@@ -234,9 +206,11 @@ class Daemon:
             ),
             config_toml=to_toml(self.config),
             clock_ns=lambda: int(loop.time() * 1e9),
-            opener=opener,
+            opener=self.robot.file_opener,
         )
-        for service in (self.pose, self.sweeper, self.gps, self.gate):
+        services: list[Any] = [self.pose, self.gps, self.gate, self.points, self.maps]
+        services += [self.mission, self.mission.sweeper] if self.mission.sweeper else [self.mission]
+        for service in services:
             service.recorder = self.recorder
 
     def _open_stream(self) -> None:
@@ -261,6 +235,7 @@ class Daemon:
                 f"stream: cannot listen on {s.host}:{s.port}: "
                 f"{exc.strerror or exc} (errno {exc.errno}); another robotd running?"
             ) from None
+        self.points.stream = self.maps.stream = self.stream
         self.result.stream_port = self.stream.port
 
     def _robot_moving(self) -> bool:
@@ -272,72 +247,18 @@ class Daemon:
         self._moves_seen = drive.moves
         return moved or drive.is_moving
 
-    # ---------------------------------------------------------------- points
-
-    async def _emit(self, point: SweepPoint) -> None:
-        self.recorder.record(
-            "/sweep/emit",
-            point.stamp_ns,
-            {"station": point.station, "step": point.step, "attempt": point.attempt},
-        )
-        # A step measured again (after a LIDAR outage) replaces its failed first try.
-        key = (point.station, point.step)
-        if key in self._index:
-            replaced = self.result.points[self._index[key]]
-            self._count(replaced, -1)
-            self.result.points[self._index[key]] = point
-        else:
-            self._index[key] = len(self.result.points)
-            self.result.points.append(point)
-        self._count(point, +1)
-        if point.failed:
-            log.warning(
-                "step failed station=%d step=%d pan=%g tilt=%g reason=%s",
-                point.station,
-                point.step,
-                point.pan_deg,
-                point.tilt_deg,
-                point.failed,
-            )
-            return
-        self._batch.append(point)
-        # Batches keep the viewer's load low at high rates (at most 20 points, 10 ms); at a
-        # sweep's usual pace every point goes out at once.
-        if len(self._batch) >= 20 or point.stamp_ns - self._last_flush_ns >= 10_000_000:
-            self._flush_batch()
-
-    def _count(self, point: SweepPoint, sign: int) -> None:
-        if point.ok:
-            self.result.points_ok += sign
-        else:
-            self.result.steps_failed += sign
-
-    def _flush_batch(self) -> None:
-        if self.stream is not None and self._batch:
-            colours = distance_colours([p.range_m for p in self._batch], COLOUR_RANGE_M)
-            # Stamped with the oldest point: a viewer's latency counts from it.
-            self.stream.publish_points(self._batch, colours, self._batch[0].stamp_ns)
-        if self._batch:
-            self._last_flush_ns = self._batch[-1].stamp_ns
-        self._batch = []
-
     # ---------------------------------------------------------------- outputs
 
     async def _output_job(self) -> Callable[[], list[str]]:
         """A snapshot of what the outputs are made of (the maps' on their worker). The job it
         returns writes them (cloud, path, pictures, map; each replaced atomically) from any
         thread."""
-        points = list(self.result.points)
+        points = list(self.points.points)
         path = self.pose.history.path()
         self.result.path = path
         anchor = self.gps.anchor
-        stations = [(x, y) for x, y, _, _ in self.result.station_poses]
-        mapper = self.urg_map.mapper or self.station_map.mapper
-        grid, trajectory = (
-            await self.mapping.call(lambda: (mapper.grid.snapshot(), mapper.trajectory.rows()))
-            if mapper is not None
-            else (None, [])
-        )
+        stations = [(x, y) for x, y, _, _ in self.mission.done.poses]
+        grid, trajectory = await self.maps.snapshot()
         out_dir = self.out_dir
 
         def job() -> list[str]:
@@ -352,7 +273,7 @@ class Daemon:
         """Write the outputs off the event loop. A failure (the directory gone, the card
         read-only or full) is logged with the path and errno and kept in
         ``result.output_error``; the daemon goes on."""
-        if self._released:
+        if self.points.released:
             return self.result.outputs
         try:
             job = await self._output_job()
@@ -373,8 +294,8 @@ class Daemon:
         log.info(
             "outputs written dir=%s points=%d failed=%d",
             self.out_dir,
-            self.result.points_ok,
-            self.result.steps_failed,
+            self.points.points_ok,
+            self.points.steps_failed,
         )
         return written
 
@@ -386,12 +307,6 @@ class Daemon:
         except RuntimeError:
             return self.worst_loop_lag_s
         return max(self.worst_loop_lag_s, float(getattr(loop, "longest_stall_s", 0.0)))
-
-    def _release_cloud(self) -> None:
-        """The mission is done and written: let its points go (the counts stay)."""
-        self._released = True
-        self.result.points = []
-        self._index.clear()
 
     async def _watch_loop(self) -> None:
         """The loop-lag monitor: a probe that should wake after LAG_PROBE_S wakes late by as
@@ -409,6 +324,16 @@ class Daemon:
                 log.warning("event loop stalled lag_ms=%.0f", lag * 1e3)
 
     # ---------------------------------------------------------------- services
+
+    async def _follow_urg(self) -> None:
+        if self.robot.urg is not None:
+            await self.maps.follow_urg(
+                self.robot.urg,
+                self.urg_worker,
+                self.pose,
+                self.mission.heading_trusted,
+                self.config.urg.period_s,
+            )
 
     async def _publish(self) -> None:
         loop = asyncio.get_running_loop()
@@ -474,23 +399,24 @@ class Daemon:
             await asyncio.sleep(min(period or 1.0, 1.0))
 
     def status(self) -> dict[str, Any]:
-        done, total = self.sweeper.progress
+        station, done, total = self.mission.progress
+        sweep = self.mission.sweep_stats
         stuck = self._stuck_workers(STUCK_AFTER_S)
         errors = sum(self.robot.lidar.bus_errors.values()) if self.robot.lidar else 0
         gate = self.gate.gate
         return {
-            "station": self.sweeper.station,
+            "station": station,
             "steps_done": done,
             "steps_total": total,
-            "points": self.result.points_ok,
-            "steps_failed": self.result.steps_failed,
-            "lidar": self.sweeper.stats.health,
+            "points": self.points.points_ok,
+            "steps_failed": self.points.steps_failed,
+            "lidar": sweep.health,
             "motion_gate": gate.state.value if gate else "off",
             "pauses": len(gate.pauses) if gate else 0,
             "gps_fix": self.gps.has_fix,
             "i2c_errors": errors,
             # Per LIDAR sample taken: a bus going bad shows as a rising rate, not a count.
-            "i2c_error_percent": 100.0 * errors / max(1, self.sweeper.stats.samples_taken),
+            "i2c_error_percent": 100.0 * errors / max(1, sweep.samples_taken),
             "blocked": self.guard.blocked.side if self.guard.blocked else "",
             "viewers": self.stream.viewers.count if self.stream is not None else 0,
             "recording": (
@@ -498,144 +424,10 @@ class Daemon:
             ),
             "stuck": stuck,
             "health": (
-                "degraded"
-                if self.sweeper.stats.health != "ok" or self.recorder.error or stuck
-                else "ok"
+                "degraded" if sweep.health != "ok" or self.recorder.error or stuck else "ok"
             ),
             "worst_loop_lag_ms": round(self.loop_lag_s * 1e3, 1),
         }
-
-    async def _map_station(
-        self, points: list[SweepPoint], pose: tuple[float, float, float], stamp_ns: int
-    ) -> None:
-        corrected = await self.mapping.call(
-            self.station_map.add_station, points, pose, stamp_ns / 1e9
-        )
-        grid = self.station_map.grid
-        if corrected is None or grid is None:
-            return
-        log.info(
-            "map station=%d ring matched dx_m=%.3f dy_m=%.3f dyaw_deg=%.2f",
-            len(self.station_map.corrected),
-            corrected[0] - pose[0],
-            corrected[1] - pose[1],
-            math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
-        )
-        if self.stream is not None:
-            cells = await self.mapping.call(occupancy_percent, grid)
-            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, stamp_ns)
-
-    async def _urg_mapping(self) -> None:
-        """Every URG-04LX scan matched to its map (odometry + compass as the first guess),
-        recorded, and the map streamed once a second."""
-        urg = self.robot.urg
-        if urg is None:
-            return
-        u = self.config.urg
-        loop = asyncio.get_running_loop()
-        await self.heading_trusted.wait()
-        next_publish = 0.0
-        params = urg.parameters
-        while True:
-            try:
-                scan = await self.urg_worker.call(urg.scan)
-            except SensorError as exc:
-                self.urg_failures += 1
-                log.warning("urg scan failed error=%s", exc)
-                await asyncio.sleep(u.period_s)
-                continue
-            now = loop.time()
-            stamp_ns = int(now * 1e9)
-            here = self.pose.latest()
-            pose = (here.x_m, here.y_m, here.yaw_rad)
-            self.recorder.record(
-                "/raw/urg",
-                stamp_ns,
-                {
-                    "values_mm": scan.values_mm.tolist(),
-                    "timestamp_ms": scan.timestamp_ms,
-                    "steps": [params.amin, params.amax, params.ares, params.afrt],
-                    "odometry_pose": list(pose),
-                },
-            )
-            corrected = await self.mapping.call(
-                self.urg_map.add, Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), pose
-            )
-            grid = self.urg_map.grid
-            if self.stream is not None and grid is not None and now >= next_publish:
-                cells = await self.mapping.call(occupancy_percent, grid)
-                self.stream.publish_map(
-                    cells, grid.origin, grid.resolution, corrected, int(now * 1e9)
-                )
-                next_publish = now + 1.0
-            await asyncio.sleep(u.period_s)
-
-    async def _mission(self) -> None:
-        cfg = self.config.sweep
-        async with asyncio.timeout(30.0):
-            await self.pose.ready.wait()
-        if (
-            cfg.calibrate_compass == "if-missing"
-            and self.robot.compass is not None
-            and not calibration_path(self.config).exists()
-        ):
-            from robot.calibrate import CalibrationError, calibrate_compass_async
-
-            log.info("no compass calibration stored: spinning to calibrate")
-            try:
-                await calibrate_compass_async(self.robot, self.i2c)
-                self.result.calibrated = True
-            except (CalibrationError, SensorError) as exc:
-                log.error("compass calibration failed error=%s: headings uncorrected", exc)
-            self.pose.reset_yaw()  # take the first calibrated reading as truth
-            await self.pose.read_compass_once()
-        self.heading_trusted.set()
-        for index, (x, y) in enumerate(cfg.stations):
-            station = index + 1
-            reached = True
-            if (
-                index > 0
-                or math.hypot(x - self.pose.latest().x_m, y - self.pose.latest().y_m) > 0.05
-            ):
-                log.info("driving to station=%d x=%.2f y=%.2f", station, x, y)
-                reached = await self.navigator.go_to(x, y)
-            if cfg.face is not None:
-                here = self.pose.latest()
-                await self.navigator.turn_to(
-                    math.atan2(cfg.face[1] - here.y_m, cfg.face[0] - here.x_m)
-                )
-            self.guard.stop()
-            # Let the heading settle on the compass before measuring from here.
-            await asyncio.sleep(HEADING_SETTLE_S)
-            here = self.pose.latest()
-            self.result.stations_reached.append(reached)
-            self.result.station_poses.append(
-                (here.x_m, here.y_m, here.yaw_rad, here.stamp_ns / 1e9)
-            )
-            self.recorder.record(
-                "/mission/station",
-                here.stamp_ns,
-                {"station": station, "x_m": here.x_m, "y_m": here.y_m, "yaw_rad": here.yaw_rad,
-                 "reached": reached},
-            )  # fmt: skip
-            log.info(
-                "sweep start station=%d x=%.3f y=%.3f yaw_deg=%.2f steps=%d",
-                station,
-                here.x_m,
-                here.y_m,
-                math.degrees(here.yaw_rad),
-                len(self.pattern.steps()),
-            )
-            points = await self.sweeper.sweep(self.pattern, station)
-            self._flush_batch()
-            await self._map_station(points, (here.x_m, here.y_m, here.yaw_rad), here.stamp_ns)
-            log.info(
-                "sweep done station=%d points=%d failed=%d",
-                station,
-                sum(p.ok for p in points),
-                sum(not p.ok for p in points),
-            )
-            await self.write_outputs()
 
     async def run(
         self,
@@ -664,7 +456,7 @@ class Daemon:
                     group.create_task(self.gate.run(), name="motion"),
                     group.create_task(self.guard.run(), name="obstacles"),
                     group.create_task(self.gps.run(), name="gps"),
-                    group.create_task(self._urg_mapping(), name="urg"),
+                    group.create_task(self._follow_urg(), name="urg"),
                     group.create_task(self._publish(), name="publish"),
                 ]
                 if not hasattr(loop, "longest_stall_s"):
@@ -674,7 +466,7 @@ class Daemon:
                 tasks.append(group.create_task(self._supervise(notifier), name="supervise"))
                 # Configuration read, devices open (or known missing), stream listening.
                 notifier.ready(self.status_line())
-                mission = group.create_task(self._mission(), name="mission")
+                mission = group.create_task(self.mission.run(), name="mission")
                 mission.add_done_callback(lambda _: self.mission_done.set())
                 stopper = group.create_task(stop.wait(), name="stop")
                 done, _ = await asyncio.wait(
@@ -683,7 +475,7 @@ class Daemon:
                 if mission in done and not once and mission.exception() is None:
                     await self.write_outputs()
                     if not self.result.output_error:
-                        self._release_cloud()
+                        self.points.release()
                     log.info("mission complete: idle, streaming until stopped")
                     await stopper
                 for task in [*tasks, mission, stopper]:
@@ -702,7 +494,7 @@ class Daemon:
                     if servo is not None:
                         with contextlib.suppress(Exception):
                             servo.release()
-                self._flush_batch()
+                self.points.flush()
                 await self.write_outputs()
             finally:
                 # Whatever failed above, the recording gets its footer, the stream lets its
@@ -718,7 +510,15 @@ class Daemon:
         self.result.sim_time_s = loop.time() - start_sim
         self.result.wall_time_s = time.monotonic() - self._started_wall
         self.result.worst_loop_lag_s = self.loop_lag_s
-        stats = self.sweeper.stats
+        stats = self.mission.sweep_stats
+        self.result.points = self.points.points
+        self.result.points_ok, self.result.steps_failed = (
+            self.points.points_ok,
+            self.points.steps_failed,
+        )
+        stations = self.mission.done
+        self.result.stations_reached, self.result.station_poses = stations.reached, stations.poses
+        self.result.calibrated = stations.calibrated
         # Not dataclasses.asdict: it rebuilds a Counter from (key, value) pairs as keys.
         self.result.stats = {
             "steps_done": stats.steps_done,

@@ -58,7 +58,8 @@ def calibration_path(config: Config) -> Path:
 class Emulator(Protocol):
     """What the emulated robot hands the hardware layer in place of real buses: an SMBus
     with the emulated chips on it, a gpiozero pin factory, the names of the ptys its GPS and
-    URG emulators write to, and a frame source. :class:`robot.sim.robot.SimRobot` is one;
+    URG emulators write to, a frame source, and the opener of the recording's files (None:
+    the real file system; the disk-full fault gives one that fills up). :class:`robot.sim.robot.SimRobot` is one;
     the layer above (the CLI, the simulation runner) builds it and passes it in, so this
     layer never imports the simulator."""
 
@@ -66,6 +67,7 @@ class Emulator(Protocol):
     pin_factory: Any
     gps_port: str
     urg_port: str
+    file_opener: Callable[[Path], Any] | None
 
     def open_camera(self) -> FrameSource: ...
 
@@ -93,6 +95,8 @@ class Robot:
     camera: Camera | None = None
     problems: dict[str, BaseException] = field(default_factory=dict)
     emulator: Emulator | None = None
+    #: Opens the recording's files (None: the built-in ``open``); the emulator's may fail.
+    file_opener: Callable[[Path], Any] | None = None
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -135,6 +139,7 @@ def build_robot(
         gps_port = emulator.gps_port
         urg_port = emulator.urg_port
         camera_opener = emulator.open_camera
+        robot.file_opener = emulator.file_opener
     else:
         _attempt(robot, "i2c", lambda: _open_i2c(robot, config))
         pin_factory = _attempt(robot, "gpio", _default_pin_factory)

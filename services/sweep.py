@@ -36,11 +36,9 @@ from drivers.lidar_lite import LidarLiteV3, LidarReading
 from drivers.servo import PanTiltServo
 from services.filters import RangeFilter
 from services.geometry import HeadGeometry, world_point
-from services.messages import SweepPoint
+from services.messages import FailureKind, StepFailure, SweepPoint
 from services.motion import GateState
 from services.motion_gate import MotionGateService
-from services.obstacles import ObstacleGuard
-from services.odometry import wrap
 from services.pose import PoseService
 from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
@@ -98,9 +96,9 @@ class SweepService:
 
     def __init__(
         self,
-        lidar: LidarLiteV3 | None,
-        pan: PanTiltServo | None,
-        tilt: PanTiltServo | None,
+        lidar: LidarLiteV3,
+        pan: PanTiltServo,
+        tilt: PanTiltServo,
         i2c: DeviceWorker,
         pose: PoseService,
         gate: MotionGateService,
@@ -133,8 +131,6 @@ class SweepService:
 
     async def sweep(self, pattern: SweepPattern, station: int) -> list[SweepPoint]:
         """One full sweep from where the robot stands; returns its final steps in order."""
-        if self.lidar is None or self.pan is None or self.tilt is None:
-            raise SensorError("the sweep needs the LIDAR and both servos", part="sweep")
         self.station = station
         steps = pattern.steps()
         final: dict[int, SweepPoint] = {}
@@ -171,7 +167,7 @@ class SweepService:
             await self.gate.wait_open()
             pan, tilt = steps[i]
             point, last_sample_s = await self._measure(i, pan, tilt, pattern.samples, station)
-            if point.failed and _lidar_silent(point.failed):
+            if point.failure is not None and point.failure.lidar_silent:
                 failed_run.append(i)
                 if len(failed_run) >= self.degraded_after:
                     await self._wait_for_lidar()
@@ -216,9 +212,6 @@ class SweepService:
     async def _measure(
         self, index: int, pan: float, tilt: float, samples: int, station: int
     ) -> tuple[SweepPoint, float]:
-        assert self.lidar is not None
-        assert self.pan is not None
-        assert self.tilt is not None
         lidar = self.lidar
         self.attempts[(station, index)] += 1
         attempt = self.attempts[(station, index)]
@@ -234,7 +227,7 @@ class SweepService:
             await asyncio.sleep(wait)
         readings: list[LidarReading] = []
         first_s = self._now()
-        problem = ""
+        problem = ""  # the exception that ended the samples, if one did
         for _ in range(samples):
             try:
                 reading = await self.i2c.call(lidar.measure)
@@ -270,43 +263,57 @@ class SweepService:
         }
         if not good:
             reasons = sorted({r.reason for r in readings}) or [problem or "no reading"]
-            failed = "no valid sample: " + ", ".join(reasons)
-            rec.record("/sweep/step", mid_ns, {**step_record, "failed": failed, "range_m": None})
-            return (
-                SweepPoint(
-                    mid_ns,
-                    station,
-                    index,
-                    pan,
-                    tilt,
-                    (),
-                    None,
-                    math.nan,
-                    math.nan,
-                    math.nan,
-                    pose.x_m,
-                    pose.y_m,
-                    pose.yaw_rad,
-                    int(first_s * 1e9),
-                    int(last_s * 1e9),
-                    failed,
-                    attempt,
-                ),
-                last_s,
+            # Silent: the LIDAR raised, or a transfer's retries ran out. Anything else (the
+            # sky, a dark target) is the scene's doing, not the sensor's.
+            silent = bool(problem) or not all(r.answered for r in readings)
+            failure = StepFailure(
+                FailureKind.LIDAR_SILENT if silent else FailureKind.NOTHING_SEEN,
+                "no valid sample: " + ", ".join(reasons),
             )
+            rec.record(
+                "/sweep/step",
+                mid_ns,
+                {**step_record, "failed": failure.text, "lidar_silent": silent, "range_m": None},
+            )
+            failed = SweepPoint.failed_step(
+                failure,
+                stamp_ns=mid_ns,
+                station=station,
+                step=index,
+                pan_deg=pan,
+                tilt_deg=tilt,
+                pose_x_m=pose.x_m,
+                pose_y_m=pose.y_m,
+                pose_yaw_rad=pose.yaw_rad,
+                first_sample_ns=int(first_s * 1e9),
+                last_sample_ns=int(last_s * 1e9),
+                attempt=attempt,
+            )
+            return failed, last_s
         distance = self.filter.estimate(good)
         rec.record("/sweep/step", mid_ns, {**step_record, "failed": "", "range_m": distance})
         world = world_point(distance, pan, tilt, self.head, pose.x_m, pose.y_m, pose.yaw_rad)
         point = SweepPoint(
-            mid_ns, station, index, pan, tilt, tuple(good), distance,
-            float(world[0]), float(world[1]), float(world[2]),
-            pose.x_m, pose.y_m, pose.yaw_rad, int(first_s * 1e9), int(last_s * 1e9),
+            stamp_ns=mid_ns,
+            station=station,
+            step=index,
+            pan_deg=pan,
+            tilt_deg=tilt,
+            samples_m=tuple(good),
+            range_m=distance,
+            x_m=float(world[0]),
+            y_m=float(world[1]),
+            z_m=float(world[2]),
+            pose_x_m=pose.x_m,
+            pose_y_m=pose.y_m,
+            pose_yaw_rad=pose.yaw_rad,
+            first_sample_ns=int(first_s * 1e9),
+            last_sample_ns=int(last_s * 1e9),
             attempt=attempt,
-        )  # fmt: skip
+        )
         return point, last_s
 
     async def _wait_for_lidar(self) -> None:
-        assert self.lidar is not None
         lidar = self.lidar
         start = self._now()
         self.stats.health = "degraded"
@@ -323,7 +330,7 @@ class SweepService:
             except SensorError:
                 continue
             # Answering at all is enough: "invalid signal" is the sky, not a dead sensor.
-            if not reading.reason.startswith("bus error"):
+            if reading.answered:
                 break
         self.stats.lidar_outages.append((start, self._now()))
         self.stats.health = "ok"
@@ -347,86 +354,3 @@ def _sample(
         "bias_corrected": reading.bias_corrected,
         "reason": reading.reason,
     }
-
-
-def _lidar_silent(failed: str) -> bool:
-    """A failure that means the LIDAR did not answer (not: it saw nothing to measure)."""
-    return "bus error" in failed or "timeout" in failed or "error:" in failed
-
-
-class Navigator:
-    """Drives between stations on the pose estimate, through the obstacle guard."""
-
-    def __init__(
-        self,
-        pose: PoseService,
-        guard: ObstacleGuard,
-        *,
-        drive_speed: float = 0.5,
-        turn_speed: float = 0.35,
-        period_s: float = 0.05,
-    ) -> None:
-        self.pose, self.guard = pose, guard
-        self.drive_speed, self.turn_speed, self.period_s = drive_speed, turn_speed, period_s
-
-    async def turn_to(
-        self, yaw: float, tolerance_rad: float = math.radians(3.0), timeout_s: float = 30.0
-    ) -> bool:
-        """Turn in place to ``yaw``; False only if an obstacle blocks the turn.
-
-        The wheels' yaw is coarse (one encoder tick is several degrees on a small robot), so
-        after each turn the robot stands a moment for the compass to settle the estimate,
-        then corrects, up to three times.
-        """
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        for _ in range(3):
-            while loop.time() < deadline:
-                error = wrap(yaw - self.pose.latest().yaw_rad)
-                if abs(error) <= tolerance_rad:
-                    break
-                speed = self.turn_speed * min(1.0, max(0.3, abs(error) / math.radians(30)))
-                direction = 1.0 if error > 0 else -1.0
-                if await self.guard.drive(-direction * speed, direction * speed) is not None:
-                    return False
-                await asyncio.sleep(self.period_s)
-            self.guard.stop()
-            await asyncio.sleep(0.6)  # standing still: the compass settles the heading
-            if abs(wrap(yaw - self.pose.latest().yaw_rad)) <= tolerance_rad:
-                break
-        return True
-
-    async def go_to(
-        self, x: float, y: float, tolerance_m: float = 0.02, timeout_s: float = 120.0
-    ) -> bool:
-        """Turn toward the goal, then drive to it steering on the heading; False if blocked."""
-        here = self.pose.latest()
-        if math.hypot(x - here.x_m, y - here.y_m) <= tolerance_m:
-            return True
-        if not await self.turn_to(math.atan2(y - here.y_m, x - here.x_m)):
-            return False
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        while loop.time() < deadline:
-            here = self.pose.latest()
-            dx, dy = x - here.x_m, y - here.y_m
-            distance = math.hypot(dx, dy)
-            # Along-track distance: stop when the goal is reached or passed.
-            along = dx * math.cos(here.yaw_rad) + dy * math.sin(here.yaw_rad)
-            if distance <= tolerance_m or along <= 0:
-                break
-            heading_error = wrap(math.atan2(dy, dx) - here.yaw_rad) if distance > 0.1 else 0.0
-            speed = self.drive_speed * min(1.0, max(0.2, distance / 0.3))
-            steer = max(-0.3, min(0.3, 1.5 * heading_error)) * speed
-            if (blocked := await self.guard.drive(speed - steer, speed + steer)) is not None:
-                log.warning(
-                    "station not reached: blocked side=%s distance_m=%.2f",
-                    blocked.side,
-                    blocked.distance_m,
-                )
-                return False
-            await asyncio.sleep(self.period_s)
-        self.guard.stop()
-        await asyncio.sleep(0.5)
-        here = self.pose.latest()
-        return math.hypot(x - here.x_m, y - here.y_m) <= max(tolerance_m, 0.05)

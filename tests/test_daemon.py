@@ -78,7 +78,7 @@ def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> Non
 
     def hold_until_viewer(daemon: Daemon) -> None:
         # Start the mission only once the viewer is subscribed.
-        original = daemon._mission
+        original = daemon.mission.run
 
         async def mission() -> None:
             while daemon.stream is None:
@@ -91,7 +91,7 @@ def test_a_viewer_decodes_the_points_written_to_cloud_ply(tmp_path: Path) -> Non
             result["viewers"] = daemon.status()["viewers"]
             await original()
 
-        daemon._mission = mission  # type: ignore[method-assign]
+        daemon.mission.run = mission  # type: ignore[method-assign]
 
     import dataclasses
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.emulated.disk import enospc_opener
 from robot.config import load_config
 from robot.replay import ReplayError, export, replay
 from robot.sim.run import run_sim
@@ -20,7 +21,6 @@ from services.recording import (
     SCHEMAS,
     Recorder,
     RecordingSettings,
-    enospc_opener,
     read_recording,
 )
 from tests.helpers import robotd

@@ -32,6 +32,7 @@ import numpy as np
 from gpiozero.pins.mock import MockFactory, MockPWMPin
 
 from drivers.emulated.compass import QMC5883LEmulator
+from drivers.emulated.disk import enospc_opener
 from drivers.emulated.frames import FrameSourceEmulator
 from drivers.emulated.gpio import EchoTriggerPin, QuadratureEncoderEmulator
 from drivers.emulated.lidar_lite import MAX_RANGE_M, LidarLiteEmulator
@@ -231,10 +232,14 @@ class SimRobot:
             )
             self.urg = UrgEmulator(self._urg_scan)
             self.urg_port = self.urg.port_name
+        #: Opens the recording's files: this one fills up after 64 kB (``recording.disk_full``).
+        self.file_opener = enospc_opener(64 * 1024) if "recording.disk_full" in faults else None
         self._gps_mode = (
             "silent" if "gps.silent" in faults else "garbage" if "gps.garbage" in faults else "ok"
         )
-        self._next_nmea = timing.monotonic() + 1.0
+        # Threaded (``run``, ``check``): the receiver has been talking for a while, so the
+        # first sentence is there as soon as the port opens. Simulated: one a second from 1 s.
+        self._next_nmea = timing.monotonic() + (0.0 if threaded else 1.0)
         self._gps_start = timing.monotonic()
         self._gps_error = [0.0, 0.0]
         self._camera_dead = "camera.dead" in faults

@@ -193,8 +193,8 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
     """How the daemon's 2D map agrees with the true walls: the share of occupied cells
     within 1.5 cells of a true surface, and their RMS distance. The map is the URG-04LX's
     when there is one, else the sweep's horizontal ring, matched station by station."""
-    urg = daemon.urg_map.mapper
-    grid = urg.grid if urg is not None else daemon.station_map.grid
+    urg = daemon.maps.urg.mapper
+    grid = urg.grid if urg is not None else daemon.maps.stations.grid
     if grid is None:
         return {"occupied_cells": 0}
     x0, y0 = chosen.stations[0]
@@ -225,7 +225,7 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
         )
         summary["ms_per_scan_median"] = round(float(np.median(urg.stats.seconds_array())) * 1e3, 3)
     else:
-        summary["stations_matched"] = len(daemon.station_map.corrected)
+        summary["stations_matched"] = len(daemon.maps.stations.corrected)
     return summary
 
 

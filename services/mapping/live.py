@@ -1,0 +1,141 @@
+"""Live mapping on the robot: the sweep's horizontal ring station by station, and a
+URG-04LX (when there is one) scan by scan, each matched to its own 2D map.
+
+Every call into a mapper runs on the ``mapping`` worker: a match takes milliseconds (more
+when the grid grows or a station's ring is matched), so it never runs on the event loop, and
+one thread owns the maps (the pictures and the published grid are taken from them there
+too). The maps go to the live stream: the ring's after each station, the URG's once a
+second.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from drivers.errors import SensorError
+from drivers.urg import Urg04lx
+from services.mapping.files import occupancy_percent
+from services.mapping.grid import OccupancyGrid
+from services.mapping.mapper import Mapper, Pose, RobotScanMapper, Scan, StationMapper
+from services.messages import SweepPoint
+from services.pose import PoseService
+from services.recording import NullRecorder, RawRecorder
+from services.workers import DeviceWorker
+
+log = logging.getLogger("robotd.daemon")
+
+#: How often the URG's map goes to the viewers, seconds.
+URG_MAP_PUBLISH_S = 1.0
+
+
+class MapSink(Protocol):
+    """Where maps go live (:class:`services.stream.LiveStream`)."""
+
+    def publish_map(
+        self,
+        cells: Any,
+        origin: tuple[float, float],
+        resolution: float,
+        pose: Pose | None,
+        stamp_ns: int,
+    ) -> None: ...
+
+
+class LiveMapping:
+    """The robot's two 2D maps and the worker they live on.
+
+    :param mapping: the worker every mapper call runs on (inline in the simulator).
+    :param urg_offset_m: the URG's position on the robot, (x forward, y left), metres.
+    """
+
+    def __init__(self, mapping: DeviceWorker, urg_offset_m: tuple[float, float]) -> None:
+        self.worker = mapping
+        #: The 2D map of the sweep's horizontal ring, matched station by station.
+        self.stations = StationMapper()
+        #: The 2D map of the URG-04LX, matched with every scan (when there is one).
+        self.urg = RobotScanMapper(urg_offset_m)
+        self.urg_failures = 0
+        self.recorder: RawRecorder = NullRecorder()
+        self.stream: MapSink | None = None
+
+    @property
+    def mapper(self) -> Mapper | None:
+        """The map the outputs show: the URG's when there is one, else the ring's."""
+        return self.urg.mapper or self.stations.mapper
+
+    async def snapshot(self) -> tuple[OccupancyGrid | None, list[tuple[float, ...]]]:
+        """A copy of the output map's grid and its trajectory, taken on the worker."""
+        mapper = self.mapper
+        if mapper is None:
+            return None, []
+        return await self.worker.call(lambda: (mapper.grid.snapshot(), mapper.trajectory.rows()))
+
+    async def add_station(self, points: Sequence[SweepPoint], pose: Pose, stamp_ns: int) -> None:
+        """Match a station's ring into the map; log the correction, stream the map."""
+        corrected = await self.worker.call(self.stations.add_station, points, pose, stamp_ns / 1e9)
+        grid = self.stations.grid
+        if corrected is None or grid is None:
+            return
+        log.info(
+            "map station=%d ring matched dx_m=%.3f dy_m=%.3f dyaw_deg=%.2f",
+            len(self.stations.corrected),
+            corrected[0] - pose[0],
+            corrected[1] - pose[1],
+            math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
+        )
+        if self.stream is not None:
+            cells = await self.worker.call(occupancy_percent, grid)
+            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, stamp_ns)
+
+    async def follow_urg(
+        self,
+        urg: Urg04lx,
+        bus: DeviceWorker,
+        pose: PoseService,
+        heading_trusted: asyncio.Event,
+        period_s: float,
+    ) -> None:
+        """Every URG-04LX scan matched to its map (odometry + compass as the first guess),
+        recorded, and the map streamed once a second. Starts once ``heading_trusted`` is
+        set: scans before the compass is calibrated would leave ghost walls."""
+        loop = asyncio.get_running_loop()
+        await heading_trusted.wait()
+        next_publish = 0.0
+        params = urg.parameters
+        while True:
+            try:
+                scan = await bus.call(urg.scan)
+            except SensorError as exc:
+                self.urg_failures += 1
+                log.warning("urg scan failed error=%s", exc)
+                await asyncio.sleep(period_s)
+                continue
+            now = loop.time()
+            stamp_ns = int(now * 1e9)
+            here = pose.latest()
+            odometry = (here.x_m, here.y_m, here.yaw_rad)
+            self.recorder.record(
+                "/raw/urg",
+                stamp_ns,
+                {
+                    "values_mm": scan.values_mm.tolist(),
+                    "timestamp_ms": scan.timestamp_ms,
+                    "steps": [params.amin, params.amax, params.ares, params.afrt],
+                    "odometry_pose": list(odometry),
+                },
+            )
+            corrected = await self.worker.call(
+                self.urg.add, Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), odometry
+            )
+            grid = self.urg.grid
+            if self.stream is not None and grid is not None and now >= next_publish:
+                cells = await self.worker.call(occupancy_percent, grid)
+                self.stream.publish_map(
+                    cells, grid.origin, grid.resolution, corrected, int(now * 1e9)
+                )
+                next_publish = now + URG_MAP_PUBLISH_S
+            await asyncio.sleep(period_s)
