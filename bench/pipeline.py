@@ -31,7 +31,7 @@ from drivers.emulated.lidar_lite import LidarLiteEmulator
 from drivers.emulated.smbus import EmulatedSMBus
 from drivers.lidar_lite import LidarLiteV3
 from robot.config import Config
-from robot.daemon import head_geometry
+from robot.wiring import head_geometry
 from services.export import distance_colours
 from services.filters import make_filter
 from services.geometry import world_point

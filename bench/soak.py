@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from robot.config import load_config  # noqa: E402
-from robot.sim.run import run_sim  # noqa: E402
+from robot.simulate import run_sim  # noqa: E402
 
 
 def proc_sample(pid: int | str = "self") -> dict[str, float]:

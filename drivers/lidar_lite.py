@@ -33,6 +33,9 @@ wedged, not that one reading was unlucky.
 
 Datasheet and libraries: Garmin LIDAR-Lite v3 Operation Manual; garmin/LIDARLite_Arduino_Library
 ``src/LIDARLite.cpp`` and ``doc/LLv3-I2C-Guidelines.pdf``; garmin/LIDARLite_RaspberryPi_Library.
+
+Why one module: one module per part. The register map, the presets, the bus protocol and
+the measurement's failure handling are one driver's, and are read together.
 """
 
 from __future__ import annotations

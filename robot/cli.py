@@ -3,6 +3,9 @@
 Exit status: 0 success; 1 a check or task failed; 2 bad configuration or usage (the
 daemon's unit lists 2 in ``RestartPreventExitStatus=`` so systemd does not restart-loop
 on a typo). Expected failures print one line on stderr, never a traceback.
+
+Why one module: every command's arguments and its handler, side by side, so ``--help``,
+the README's commands table and the code are checked against one file.
 """
 
 from __future__ import annotations
@@ -277,7 +280,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         return EXIT_OK
     config = _load(args)
     if args.command == "sim":
-        from robot.sim.run import run_sim
+        from robot.simulate import run_sim
 
         summary = run_sim(
             config,

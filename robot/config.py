@@ -4,29 +4,32 @@ No file is needed to start: the built-in default is the emulated robot (``[robot
 hardware = "emulated"``). On the Pi the file is ``/etc/robotd/robotd.toml``;
 ``systemd/robotd.toml`` is a complete, commented example.
 
-Every section and key is declared here with its type and its allowed range. Unknown
+Every section and key is declared here with its type and its allowed range (the rules
+are in each field's metadata; :mod:`robot.settings` is the machinery that applies them). Unknown
 sections and keys, wrong types, out-of-range values and a GPIO pin used twice are errors
 that name the file, the key and what was expected (:class:`ConfigError`), so a typo in a
 robot's config fails at start-up instead of silently running with a default.
+
+Why one module: the schema, every section and the rules between them, in the order an
+operator reads ``systemd/robotd.toml``; the machinery is in :mod:`robot.settings`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import stat
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal
 
 from drivers.lidar_lite import PRESETS
+from robot.settings import ConfigError as ConfigError
+from robot.settings import build, choice, choices, pair, pairs, read_small_file
+from robot.settings import number as _num
+from robot.settings import pin as _pin
+from robot.settings import to_toml as to_toml
 
-#: GPIO numbers (BCM) that exist on the 40-pin header.
-GPIO_RANGE = (0, 27)
 #: Pins taken by buses robotd uses: I2C1 SDA/SCL, and the UART when the GPS is on serial0.
 I2C1_PINS = {2: "i2c (SDA)", 3: "i2c (SCL)"}
 UART_PINS = {14: "gps (UART TXD)", 15: "gps (UART RXD)"}
@@ -49,37 +52,6 @@ FAULTS = (
     "camera.dead",
     "recording.disk_full",
 )
-
-
-class ConfigError(ValueError):
-    """A configuration problem: ``file``, dotted ``key`` (may be empty) and what is wrong."""
-
-    def __init__(self, file: str, key: str, message: str) -> None:
-        self.file, self.key, self.message = file, key, message
-        where = f"{file}: {key}: " if key else f"{file}: "
-        # One line whatever the file's name or content holds.
-        super().__init__((where + message).replace("\r", "\\r").replace("\n", "\\n"))
-
-
-def _spec(
-    *,
-    lo: float | None = None,
-    hi: float | None = None,
-    pin: bool = False,
-    hex: bool = False,
-    unit: str = "",
-) -> dict[str, Any]:
-    return {"lo": lo, "hi": hi, "pin": pin, "hex": hex, "unit": unit}
-
-
-def _pin(default: int | None) -> Any:
-    return field(default=default, metadata=_spec(lo=GPIO_RANGE[0], hi=GPIO_RANGE[1], pin=True))
-
-
-def _num(
-    default: float | int | None, lo: float, hi: float, unit: str = "", hex: bool = False
-) -> Any:
-    return field(default=default, metadata=_spec(lo=lo, hi=hi, unit=unit, hex=hex))
 
 
 @dataclass(frozen=True)
@@ -108,7 +80,7 @@ class LidarSection:
     """Garmin LIDAR-Lite v3 on I2C."""
 
     address: int = _num(0x62, 0x03, 0x77, hex=True)
-    preset: str = "default"
+    preset: str = choice("default", PRESETS)
     busy_timeout_s: float = _num(0.1, 0.005, 5.0, "s")
     retries: int = _num(3, 0, 20)
     bias_every: int = _num(100, 1, 10000)
@@ -279,10 +251,10 @@ class SweepSection:
     ema_alpha: float = _num(5.0 / 14.0, 0.01, 1.0)
     #: Stations to sweep from, [x, y] metres in the local frame (x east, y north from the
     #: start position). The robot drives between them, obstacle-aware.
-    stations: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+    stations: tuple[tuple[float, float], ...] = pairs(((0.0, 0.0),), "station")
     #: Where the robot faces at each station: [x, y] of the scene's centre; None keeps the
     #: heading it arrives with.
-    face: tuple[float, float] | None = None
+    face: tuple[float, float] | None = pair(None)
     #: Spin and calibrate the compass at start when no calibration is stored.
     calibrate_compass: Literal["if-missing", "never"] = "if-missing"
     drive_speed: float = _num(0.5, 0.05, 1.0)
@@ -342,7 +314,7 @@ class RecordingSection:
 class EmulationSection:
     """Only for `hardware = "emulated"`: faults to inject, and the noise seed."""
 
-    faults: tuple[str, ...] = ()
+    faults: tuple[str, ...] = choices((), FAULTS, "fault")
     seed: int = _num(0, 0, 2**31 - 1)
 
 
@@ -396,7 +368,7 @@ def load_config(
     name = str(path) if path is not None else "<built-in default>"
     data: dict[str, Any] = {}
     if path is not None:
-        raw = _read_small_file(Path(path), name)
+        raw = read_small_file(Path(path), name)
         try:
             data = tomllib.loads(raw.decode("utf-8"))
         except UnicodeDecodeError:
@@ -407,197 +379,9 @@ def load_config(
             raise ConfigError(name, "", f"not a usable TOML value: {exc}") from None
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
-    config: Config = _build(Config, data, name, "")
+    config: Config = build(Config, data, name)
     _check_consistency(config, name)
     return config
-
-
-#: A configuration is a few kB; anything larger is something else.
-MAX_CONFIG_BYTES = 1_000_000
-
-
-def _read_small_file(path: Path, name: str) -> bytes:
-    """The bytes of a regular file of at most :data:`MAX_CONFIG_BYTES`, checked before reading
-    (``/dev/zero`` is endless, a FIFO would block, a directory cannot be read)."""
-    try:
-        # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer.
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-        with os.fdopen(fd, "rb") as stream:
-            info = os.fstat(stream.fileno())
-            if not stat.S_ISREG(info.st_mode):
-                raise ConfigError(name, "", "not a regular file")
-            if info.st_size > MAX_CONFIG_BYTES:
-                raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
-            raw: bytes = stream.read(MAX_CONFIG_BYTES + 1)
-    except FileNotFoundError:
-        raise ConfigError(name, "", "no such file") from None
-    except IsADirectoryError:  # os.open takes a directory; the file object refuses it
-        raise ConfigError(name, "", "not a regular file (a directory)") from None
-    except OSError as exc:
-        raise ConfigError(name, "", f"cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_CONFIG_BYTES:  # it grew while being read
-        raise ConfigError(name, "", "larger than 1 MB: not a robotd configuration")
-    return raw
-
-
-def _build(cls: type[Any], data: Any, file: str, prefix: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(file, prefix.rstrip("."), f"expected a table [{prefix.rstrip('.')}]")
-    hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        key = prefix + _shown_key(unknown[0])
-        kind = "section" if not prefix else "key"
-        raise ConfigError(
-            file, key, f"unknown {kind}; expected one of: {', '.join(sorted(fields))}"
-        )
-    values: dict[str, Any] = {}
-    defaults = cls()
-    for name, f in fields.items():
-        if name not in data:
-            continue
-        key = prefix + name
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint):
-            # Sections with non-default defaults (pan, tilt) start from those.
-            base = getattr(defaults, name)
-            merged = {k.name: getattr(base, k.name) for k in dataclasses.fields(base)}
-            built = _build(type(base), data[name], file, key + ".")
-            merged.update({k: getattr(built, k) for k in data[name]})
-            values[name] = type(base)(**merged)
-        else:
-            values[name] = _value(hint, data[name], file, key, f.metadata)
-    return cls(**values)
-
-
-def _value(hint: Any, value: Any, file: str, key: str, meta: typing.Mapping[str, Any]) -> Any:
-    origin = get_origin(hint)
-    args = get_args(hint)
-    if origin is Literal:
-        if value not in args:
-            choices = ", ".join(repr(a) for a in args)
-            raise ConfigError(file, key, f"expected one of {choices}, got {_short(value)}")
-        return value
-    if origin in (types.UnionType, typing.Union):
-        # Only `T | None` appears: TOML has no null, so absence already means None.
-        inner = next(a for a in args if a is not type(None))
-        return _value(inner, value, file, key, meta)
-    if origin is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] is not str:
-        # A list of [x, y] pairs (stations).
-        if not isinstance(value, list) or not all(
-            isinstance(v, list) and len(v) == 2 and all(_finite(c) for c in v) for v in value
-        ):
-            raise ConfigError(
-                file, key, f"expected a list of finite [x, y] pairs in metres, got {_short(value)}"
-            )
-        if not value:
-            raise ConfigError(file, key, "expected at least one [x, y] station")
-        return tuple((float(a), float(b)) for a, b in value)
-    if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
-        if not isinstance(value, list) or len(value) != 2 or not all(_finite(c) for c in value):
-            raise ConfigError(file, key, f"expected finite [x, y] in metres, got {_short(value)}")
-        return (float(value[0]), float(value[1]))
-    if origin is tuple:
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(file, key, f"expected a list of strings, got {_short(value)}")
-        if key == "emulation.faults":
-            for item in value:
-                if item not in FAULTS:
-                    raise ConfigError(
-                        file, key, f"unknown fault {item!r}; expected any of: {', '.join(FAULTS)}"
-                    )
-        return tuple(value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(file, key, f"expected true or false, got {_short(value)}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(
-                file, key, f"expected an integer{_range_text(meta)}, got {_short(value)}"
-            )
-        _check_range(value, file, key, meta)
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(
-                file, key, f"expected a number{_range_text(meta)}, got {_short(value)}"
-            )
-        if not _finite(value):
-            raise ConfigError(
-                file, key, f"expected a finite number{_range_text(meta)}, got {_short(value)}"
-            )
-        _check_range(float(value), file, key, meta)
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(file, key, f"expected a string, got {_short(value)}")
-        if key == "lidar.preset" and value not in PRESETS:
-            raise ConfigError(
-                file, key, f"expected one of {', '.join(PRESETS)}, got {_short(value)}"
-            )
-        return value
-    raise TypeError(f"config key {key} has an unsupported type {hint!r}")  # pragma: no cover
-
-
-def _fmt(value: float, meta: typing.Mapping[str, Any]) -> str:
-    if meta.get("hex"):
-        return f"{int(value):#04x}"
-    return f"{value:g}"
-
-
-def _range_text(meta: typing.Mapping[str, Any]) -> str:
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is None or hi is None:
-        return ""
-    if meta.get("pin"):
-        return f" GPIO number {lo}..{hi}"
-    unit = f" {meta['unit']}" if meta.get("unit") else ""
-    return f" in {_fmt(lo, meta)}..{_fmt(hi, meta)}{unit}"
-
-
-def _expected(meta: typing.Mapping[str, Any]) -> str:
-    return (
-        "a GPIO number" + _range_text(meta)[12:]
-        if meta.get("pin")
-        else "a value" + _range_text(meta)
-    )
-
-
-def _check_range(value: float, file: str, key: str, meta: typing.Mapping[str, Any]) -> None:
-    lo, hi = meta.get("lo"), meta.get("hi")
-    # Written as "not inside" so that NaN, which compares false with everything, is outside.
-    if not ((lo is None or lo <= value) and (hi is None or value <= hi)):
-        if isinstance(value, int) and abs(value) > 10**15:
-            shown = f"an integer of {len(str(abs(value)))} digits"
-        elif meta.get("hex"):
-            shown = f"{value} ({int(value):#04x})"
-        else:
-            shown = f"{value:g}"
-        raise ConfigError(file, key, f"expected {_expected(meta)}, got {shown}")
-
-
-def _finite(value: Any) -> bool:
-    """A TOML number that is a finite float (not a bool, NaN, inf or a 400-digit integer)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return False
-    try:
-        return math.isfinite(float(value))
-    except OverflowError:
-        return False
-
-
-def _short(value: Any, limit: int = 80) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _shown_key(key: str) -> str:
-    """A key as the one error line can show it: control characters and quotes escaped."""
-    if all(c.isalnum() or c in "_-" for c in key):
-        return key
-    return repr(key)
 
 
 def validate(config: Config, file: str = "<derived configuration>") -> Config:
@@ -680,38 +464,3 @@ def _check_pins(config: Config, file: str) -> None:
             if pin in used:
                 raise ConfigError(file, key, f"GPIO{pin} is already used by {used[pin]}")
             used[pin] = key
-
-
-# ------------------------------------------------------------------------ showing
-
-
-def to_toml(config: Config) -> str:
-    """The effective configuration as TOML that :func:`load_config` reads back unchanged."""
-    lines: list[str] = []
-    for section in dataclasses.fields(config):
-        value = getattr(config, section.name)
-        lines.append(f"[{section.name}]")
-        for f in dataclasses.fields(value):
-            item = getattr(value, f.name)
-            if item is None:
-                lines.append(f"# {f.name} = (not set)")
-                continue
-            lines.append(f"{f.name} = {_toml_scalar(item, f.metadata)}")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def _toml_scalar(value: Any, meta: typing.Mapping[str, Any]) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return f"{value:#04x}" if meta.get("hex") else str(value)
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, tuple):
-        return "[" + ", ".join(_toml_scalar(v, {}) for v in value) + "]"
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_scalar(v, {}) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} as TOML")  # pragma: no cover

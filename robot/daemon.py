@@ -18,95 +18,35 @@ import contextlib
 import logging
 import signal
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from drivers.errors import SensorError
 from robot.config import Config, to_toml
 from robot.hardware import Robot, state_directory
-from robot.mission import Mission
+from robot.mission import Mission, MissionResult
 from robot.notify import Notifier, watchdog_period_s
-from services.export import write_session
-from services.filters import RangeFilter, make_filter
-from services.geo import GeoAnchor
-from services.geometry import HeadGeometry
+from robot.outputs import SessionOutputs
+from robot.status import publish_live, status_line
+from robot.wiring import head_geometry, motion_gate, range_filter
 from services.gps_service import GpsService
-from services.mapping.files import write_map
 from services.mapping.live import LiveMapping
-from services.messages import SweepPoint
-from services.motion import MotionDetector, MotionGate
 from services.motion_gate import MotionGateService
 from services.obstacles import ObstacleGuard
-from services.points import COLOUR_RANGE_M, PointStore
+from services.points import PointStore
 from services.pose import PoseService
 from services.recording import NullRecorder, Recorder, RecordingSettings
 from services.sweep import SweepService
-from services.workers import DeviceWorker, off_loop
+from services.workers import DeviceWorker, LoopWatch
 
 log = logging.getLogger("robotd.daemon")
 
-#: How often the loop-lag monitor looks, and the stall it logs.
-LAG_PROBE_S = 0.05
-LAG_LOG_S = 0.1
 #: A bus worker in one call for longer than this is reported stuck in STATUS.
 STUCK_AFTER_S = 2.0
 
 
 class StartError(RuntimeError):
     """The daemon could not start (the message says what and why): nothing was left open."""
-
-
-@dataclass
-class MissionResult:
-    points: list[SweepPoint] = field(default_factory=list)
-    stations_reached: list[bool] = field(default_factory=list)
-    station_poses: list[tuple[float, float, float, float]] = field(default_factory=list)
-    path: list[tuple[float, float, float, float]] = field(default_factory=list)
-    pauses: list[tuple[float, float]] = field(default_factory=list)
-    anchor: GeoAnchor | None = None
-    anchor_source: str = ""
-    outputs: list[str] = field(default_factory=list)
-    calibrated: bool = False
-    sim_time_s: float = 0.0
-    wall_time_s: float = 0.0
-    stats: dict[str, Any] = field(default_factory=dict)
-    stream_port: int | None = None
-    #: Why the outputs could not be written ("" when they were): the exit status says failure.
-    output_error: str = ""
-    #: The event loop's longest stall seen, in seconds.
-    worst_loop_lag_s: float = 0.0
-    #: Points and failed steps of the mission (kept when the cloud itself is released).
-    points_ok: int = 0
-    steps_failed: int = 0
-
-
-def range_filter(config: Config) -> RangeFilter:
-    """The configured filter of a step's samples (live and in replay alike)."""
-    sw = config.sweep
-    return make_filter(sw.filter, window=sw.samples, alpha=sw.ema_alpha)
-
-
-def _motion_gate(config: Config) -> MotionGate | None:
-    m = config.motion
-    if not m.enabled:
-        return None
-    return MotionGate(
-        MotionDetector(threshold=m.threshold, min_area_px=m.min_area_px),
-        pause_after_frames=m.pause_after_frames,
-        resume_after_s=m.resume_after_s,
-        on_unknown=m.on_camera_failure,
-    )
-
-
-def head_geometry(config: Config) -> HeadGeometry:
-    h = config.head
-    return HeadGeometry(
-        (h.pan_axis_x_m, h.pan_axis_y_m, h.pan_axis_z_m),
-        (h.tilt_axis_forward_m, h.tilt_axis_up_m),
-        (h.lidar_forward_m, h.lidar_up_m),
-    )
 
 
 class Daemon:
@@ -153,7 +93,7 @@ class Daemon:
         )
         self.gate = MotionGateService(
             robot.camera if m.enabled else None,
-            _motion_gate(config),
+            motion_gate(config),
             camera,
             frames_per_s=m.frames_per_s,
             robot_moving=self._robot_moving,
@@ -179,14 +119,15 @@ class Daemon:
             config, robot, self.i2c, self.pose, self.guard, sweeper, self.points, self.maps,
             self.write_outputs,
         )  # fmt: skip
+        self.outputs = SessionOutputs(
+            out_dir, self.points, self.pose, self.gps, self.mission, self.maps
+        )
         self.stream: Any = None
         self.recorder: Recorder | NullRecorder = NullRecorder()
         self.result = MissionResult()
         self._started_wall = time.monotonic()
-        self._fixes_published = 0
         self._moves_seen = 0
-        #: The longest the event loop was away, in seconds (the loop-lag monitor).
-        self.worst_loop_lag_s = 0.0
+        self.loop_watch = LoopWatch()
         #: Set when the mission has ended (done, failed or cancelled).
         self.mission_done = asyncio.Event()
 
@@ -247,81 +188,22 @@ class Daemon:
         self._moves_seen = drive.moves
         return moved or drive.is_moving
 
-    # ---------------------------------------------------------------- outputs
-
-    async def _output_job(self) -> Callable[[], list[str]]:
-        """A snapshot of what the outputs are made of (the maps' on their worker). The job it
-        returns writes them (cloud, path, pictures, map; each replaced atomically) from any
-        thread."""
-        points = list(self.points.points)
-        path = self.pose.history.path()
-        self.result.path = path
-        anchor = self.gps.anchor
-        stations = [(x, y) for x, y, _, _ in self.mission.done.poses]
-        grid, trajectory = await self.maps.snapshot()
-        out_dir = self.out_dir
-
-        def job() -> list[str]:
-            written = write_session(out_dir, points, path, anchor, stations, COLOUR_RANGE_M)
-            if grid is not None:
-                written += [f.name for f in write_map(out_dir, grid, trajectory)]
-            return written
-
-        return job
-
     async def write_outputs(self) -> list[str]:
-        """Write the outputs off the event loop. A failure (the directory gone, the card
-        read-only or full) is logged with the path and errno and kept in
-        ``result.output_error``; the daemon goes on."""
+        """Write the outputs off the event loop (see :class:`robot.outputs.SessionOutputs`);
+        a failure is logged and kept in ``result.output_error``, the daemon goes on."""
         if self.points.released:
             return self.result.outputs
-        try:
-            job = await self._output_job()
-            written = await off_loop(job)
-        except OSError as exc:
-            error, where = exc.strerror or exc, exc.filename or self.out_dir
-            self.result.output_error = f"{error} (errno {exc.errno}) path={where}"
-            log.error(
-                "outputs not written dir=%s error=%s errno=%s path=%s",
-                self.out_dir,
-                error,
-                exc.errno,
-                where,
-            )
-            return []
-        self.result.output_error = ""
-        self.result.outputs = written
-        log.info(
-            "outputs written dir=%s points=%d failed=%d",
-            self.out_dir,
-            self.points.points_ok,
-            self.points.steps_failed,
-        )
+        written = await self.outputs.write()
+        self.result.path = self.outputs.path
+        self.result.output_error = self.outputs.error
+        if not self.outputs.error:
+            self.result.outputs = written
         return written
 
     @property
     def loop_lag_s(self) -> float:
         """The event loop's longest stall so far, in seconds."""
-        try:
-            loop = asyncio.get_running_loop()
-        except RuntimeError:
-            return self.worst_loop_lag_s
-        return max(self.worst_loop_lag_s, float(getattr(loop, "longest_stall_s", 0.0)))
-
-    async def _watch_loop(self) -> None:
-        """The loop-lag monitor: a probe that should wake after LAG_PROBE_S wakes late by as
-        long as something held the loop. (The simulator's loop times each of its callbacks
-        instead, see :attr:`loop_lag_s`: a probe task would reorder a simulated run.)"""
-        last = time.monotonic()
-        while True:
-            await asyncio.sleep(LAG_PROBE_S)
-            now = time.monotonic()
-            lag = max(0.0, now - last - LAG_PROBE_S)
-            last = now
-            if lag > self.worst_loop_lag_s:
-                self.worst_loop_lag_s = lag
-            if lag > LAG_LOG_S:
-                log.warning("event loop stalled lag_ms=%.0f", lag * 1e3)
+        return self.loop_watch.worst_s
 
     # ---------------------------------------------------------------- services
 
@@ -336,43 +218,15 @@ class Daemon:
             )
 
     async def _publish(self) -> None:
-        loop = asyncio.get_running_loop()
-        next_camera = next_status = loop.time()
-        while True:
-            now = loop.time()
-            stream = self.stream
-            if stream is not None:
-                pose = self.pose.history.latest()
-                if pose is not None:
-                    stream.publish_pose(pose)
-                for fix in self.gps.fixes_since(self._fixes_published):
-                    stream.publish_fix(fix, int(now * 1e9))
-                self._fixes_published = self.gps.fix_count
-                stream.publish_logs()
-                if now >= next_camera and self.gate.latest_frame is not None:
-                    frame: Any = self.gate.latest_frame
-                    boxes = self.gate.gate.last_boxes if self.gate.gate else ()
-                    stream.publish_camera(frame.image, boxes, int(now * 1e9))
-                    next_camera = now + 1.0 / self.config.stream.camera_hz
-                if now >= next_status:
-                    stream.publish_status(self.status(), int(now * 1e9))
-                    next_status = now + 1.0
-            await asyncio.sleep(0.1)
+        await publish_live(
+            self.stream, self.pose, self.gps, self.gate, self.status,
+            camera_hz=self.config.stream.camera_hz,
+        )  # fmt: skip
 
     def status_line(self) -> str:
         """One line for ``systemctl status``."""
-        s = self.status()
-        rate = s["points"] / max(1e-9, time.monotonic() - self._started_wall)
-        health = "DEGRADED: " if s["health"] != "ok" else ""
-        if s["stuck"]:
-            # A wedged bus first: the counters below stop moving and would read as all well.
-            health += ", ".join(f"{name} bus stuck" for name in s["stuck"]) + ", "
-        return (
-            f"{health}station {s['station']} step {s['steps_done']}/{s['steps_total']}, {s['points']} points ({rate:.1f}/s), "
-            f"{s['steps_failed']} failed, lidar {s['lidar']}, gate {s['motion_gate']}, pauses {s['pauses']}, "
-            f"gps {'fix' if s['gps_fix'] else 'no fix'}, i2c errors {s['i2c_errors']} ({s['i2c_error_percent']:.1f} %), "
-            f"recording {s['recording']}, viewers {s['viewers']}, loop lag max {s['worst_loop_lag_ms']:.0f} ms"
-        )
+        elapsed_s = time.monotonic() - self._started_wall
+        return status_line(self.status(), elapsed_s)
 
     def _stuck_workers(self, longer_than_s: float) -> list[str]:
         """The workers in one call for longer than ``longer_than_s``."""
@@ -459,8 +313,8 @@ class Daemon:
                     group.create_task(self._follow_urg(), name="urg"),
                     group.create_task(self._publish(), name="publish"),
                 ]
-                if not hasattr(loop, "longest_stall_s"):
-                    tasks.append(group.create_task(self._watch_loop(), name="loop-lag"))
+                if LoopWatch.needed(loop):
+                    tasks.append(group.create_task(self.loop_watch.run(), name="loop-lag"))
                 tasks += [group.create_task(coro, name=name) for name, coro in (background or [])]
                 notifier = Notifier()
                 tasks.append(group.create_task(self._supervise(notifier), name="supervise"))

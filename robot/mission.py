@@ -13,10 +13,12 @@ import logging
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from drivers.errors import SensorError
 from robot.config import Config
 from robot.hardware import Robot, calibration_path
+from services.geo import GeoAnchor
 from services.mapping.live import LiveMapping
 from services.messages import SweepPoint
 from services.obstacles import ObstacleGuard
@@ -109,6 +111,30 @@ class Navigator:
         await asyncio.sleep(0.5)
         here = self.pose.latest()
         return math.hypot(x - here.x_m, y - here.y_m) <= max(tolerance_m, 0.05)
+
+
+@dataclass
+class MissionResult:
+    points: list[SweepPoint] = field(default_factory=list)
+    stations_reached: list[bool] = field(default_factory=list)
+    station_poses: list[tuple[float, float, float, float]] = field(default_factory=list)
+    path: list[tuple[float, float, float, float]] = field(default_factory=list)
+    pauses: list[tuple[float, float]] = field(default_factory=list)
+    anchor: GeoAnchor | None = None
+    anchor_source: str = ""
+    outputs: list[str] = field(default_factory=list)
+    calibrated: bool = False
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    stats: dict[str, Any] = field(default_factory=dict)
+    stream_port: int | None = None
+    #: Why the outputs could not be written ("" when they were): the exit status says failure.
+    output_error: str = ""
+    #: The event loop's longest stall seen, in seconds.
+    worst_loop_lag_s: float = 0.0
+    #: Points and failed steps of the mission (kept when the cloud itself is released).
+    points_ok: int = 0
+    steps_failed: int = 0
 
 
 @dataclass

@@ -27,7 +27,7 @@ import numpy as np
 
 from drivers.urg import UrgParameters, UrgScan
 from robot.config import Config, ConfigError, load_config
-from robot.daemon import head_geometry, range_filter
+from robot.wiring import head_geometry, range_filter
 from services.export import write_session
 from services.geo import GeoAnchor
 from services.geometry import world_point

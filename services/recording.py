@@ -27,6 +27,9 @@ record goes straight to the file, which is flushed and fsynced at least every ``
 so after a power cut the file reads back, by :func:`read_recording`, up to the last flush.
 A full disk (or any write error) stops recording with an error-level log; the daemon keeps
 sweeping and streaming and reports itself degraded.
+
+Why one module: the writer and the reader of one file format; a change to one must be
+read beside the other.
 """
 
 from __future__ import annotations

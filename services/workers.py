@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import queue
 import threading
 import time
@@ -21,6 +22,8 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from drivers.errors import SensorTimeout
+
+log = logging.getLogger("robotd.daemon")
 
 _T = TypeVar("_T")
 
@@ -126,3 +129,41 @@ def _settle(future: asyncio.Future[Any], result: Any, error: BaseException | Non
         future.set_exception(error)
     else:
         future.set_result(result)
+
+
+class LoopWatch:
+    """The loop-lag monitor: a probe that should wake after ``probe_s`` wakes late by as
+    long as something held the loop; stalls over ``log_s`` are logged.
+
+    The simulator's loop times each of its callbacks itself (``longest_stall_s``, see
+    :mod:`robot.sim.clock`): a probe task there would reorder a simulated run, so
+    :meth:`needed` says whether to run :meth:`run` at all.
+    """
+
+    def __init__(self, *, probe_s: float = 0.05, log_s: float = 0.1) -> None:
+        self.probe_s, self.log_s = probe_s, log_s
+        self._worst_s = 0.0
+
+    @staticmethod
+    def needed(loop: asyncio.AbstractEventLoop) -> bool:
+        return not hasattr(loop, "longest_stall_s")
+
+    @property
+    def worst_s(self) -> float:
+        """The event loop's longest stall so far, in seconds."""
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return self._worst_s
+        return max(self._worst_s, float(getattr(loop, "longest_stall_s", 0.0)))
+
+    async def run(self) -> None:
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(self.probe_s)
+            now = time.monotonic()
+            lag = max(0.0, now - last - self.probe_s)
+            last = now
+            self._worst_s = max(self._worst_s, lag)
+            if lag > self.log_s:
+                log.warning("event loop stalled lag_ms=%.0f", lag * 1e3)

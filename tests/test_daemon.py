@@ -16,8 +16,8 @@ import pytest
 
 from robot.config import load_config
 from robot.daemon import Daemon
-from robot.sim.run import run_sim
 from robot.sim.scenarios import scenario
+from robot.simulate import run_sim
 from services.export import read_ply
 from tests.helpers import robotd, run_robotd
 from tests.viewer import protobuf_decoder, view

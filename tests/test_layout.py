@@ -43,16 +43,58 @@ def test_imports_point_one_way_robot_services_drivers() -> None:
     assert not wrong, wrong
 
 
-def test_only_the_composition_root_reaches_into_the_simulator() -> None:
-    """robot/sim sits above the hardware layer and the daemon (it drives them); below it,
-    nothing imports it. The CLI builds the emulated robot and hands it down."""
+#: The robot package's own layers, bottom up. A module may import its own layer and the
+#: ones below; services and drivers sit below all of them.
+ROBOT_LAYERS = [
+    # configuration, logging, notify: used by everything above
+    {"robot.settings", "robot.config", "robot.logs", "robot.notify"},
+    # the hardware layer: builds the drivers from the configuration
+    {"robot.hardware", "robot.wiring"},
+    # the simulated world and robot, which stand in for hardware
+    {"robot.sim"},
+    # what runs on a robot: calibration, checks, the mission, the daemon and its parts
+    {"robot.calibrate", "robot.check", "robot.mission", "robot.outputs", "robot.status",
+     "robot.daemon", "robot.replay", "robot.maplog", "robot.progress"},
+    # the simulation runner (above the daemon it drives) and the command line
+    {"robot.simulate"},
+    {"robot.cli", "robot.__main__"},
+]  # fmt: skip
+
+
+def _robot_layer(module: str) -> int:
+    if module == "robot":  # the package itself: its version, nothing else
+        return 0
+    for index, layer in enumerate(ROBOT_LAYERS):
+        if any(module == name or module.startswith(name + ".") for name in layer):
+            return index
+    raise AssertionError(f"{module} is in no layer of ROBOT_LAYERS: add it where it belongs")
+
+
+def test_the_robot_package_imports_only_downward() -> None:
+    """The simulator sits beside the hardware layer, below the daemon; the runner that
+    drives the daemon against it sits above. So the hardware layer never imports the
+    simulator (the CLI builds the emulated robot and hands it down), and the simulated
+    world never imports the daemon."""
     wrong = []
     for path in _modules("robot"):
-        relative = path.relative_to(ROOT).as_posix()
-        if relative.startswith("robot/sim/") or relative == "robot/cli.py":
-            continue
-        wrong += [f"{relative} imports {n}" for n in _imports(path) if n.startswith("robot.sim")]
+        relative = path.relative_to(ROOT).with_suffix("")
+        module = ".".join(p for p in relative.parts if p != "__init__")
+        mine = _robot_layer(module)
+        for name in _imports(path):
+            if name.startswith("robot.") and _robot_layer(name) > mine:
+                wrong.append(f"{module} imports {name}")
     assert not wrong, wrong
+
+
+def test_no_module_above_400_lines_without_a_reason_at_its_top() -> None:
+    """A long module says at its top why it is one piece ("Why one module: ...")."""
+    long = []
+    for package in ("robot", "services", "drivers", "bench", "tests"):
+        for path in _modules(package):
+            text = path.read_text(encoding="utf-8")
+            if text.count("\n") > 400 and "Why one module:" not in text[:3000]:
+                long.append(f"{path.relative_to(ROOT)}: {text.count(chr(10))} lines")
+    assert not long, long
 
 
 def test_the_papers_are_cited_by_their_authors_and_nothing_points_outside() -> None:

@@ -16,7 +16,7 @@ import pytest
 from drivers.emulated.disk import enospc_opener
 from robot.config import load_config
 from robot.replay import ReplayError, export, replay
-from robot.sim.run import run_sim
+from robot.simulate import run_sim
 from services.recording import (
     SCHEMAS,
     Recorder,

@@ -18,9 +18,9 @@ from robot.config import load_config
 from robot.daemon import Daemon
 from robot.hardware import build_robot
 from robot.sim.robot import SimPinFactory, SimRobot
-from robot.sim.run import run_sim, sim_config
 from robot.sim.scenarios import scenario
 from robot.sim.world import Walker
+from robot.simulate import run_sim, sim_config
 from services.export import read_ply
 
 

@@ -13,6 +13,9 @@ Time comes from a :class:`~drivers.timing.Timing`: the virtual clock of
 :class:`~robot.sim.clock.VirtualTimeLoop` for ``robotd sim`` (deterministic, faster than real
 time), or the system clock for ``robotd run``/``check`` on the emulated robot, where a
 background thread moves the body.
+
+Why one module: the body and its emulated parts share one pose, one clock and one random
+stream; split, every part would need the others' internals to stay deterministic.
 """
 
 from __future__ import annotations

@@ -23,8 +23,9 @@ import numpy as np
 
 from drivers.timing import SYSTEM, Timing
 from robot.config import Config, EmulationSection, RobotSection, validate
-from robot.daemon import Daemon, MissionResult
+from robot.daemon import Daemon
 from robot.hardware import build_robot
+from robot.mission import MissionResult
 from robot.progress import Progress
 from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SimRobot

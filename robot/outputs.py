@@ -1,0 +1,87 @@
+"""The session's outputs: the cloud (PLY, PCD), the path, the pictures and the map, written
+after each station and at shutdown, each file replaced atomically.
+
+The parts are copied on the loop (the maps on their worker), then written in a thread: a
+slow SD card never stalls the loop, and the simulator's clock stands still meanwhile.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+from robot.mission import Mission
+from services.export import write_session
+from services.gps_service import GpsService
+from services.mapping.files import write_map
+from services.mapping.live import LiveMapping
+from services.points import COLOUR_RANGE_M, PointStore
+from services.pose import PoseService
+from services.workers import off_loop
+
+log = logging.getLogger("robotd.daemon")
+
+
+class SessionOutputs:
+    """Writes the outputs of one session into ``out_dir``."""
+
+    def __init__(
+        self,
+        out_dir: Path,
+        points: PointStore,
+        pose: PoseService,
+        gps: GpsService,
+        mission: Mission,
+        maps: LiveMapping,
+    ) -> None:
+        self.out_dir = out_dir
+        self.points, self.pose, self.gps, self.mission, self.maps = points, pose, gps, mission, maps
+        #: Why the last write failed ("" when it did not): the daemon's exit status says so.
+        self.error = ""
+        #: The robot's path as last written: (time s, x m, y m, yaw rad) rows.
+        self.path: list[tuple[float, float, float, float]] = []
+
+    async def _job(self) -> Callable[[], list[str]]:
+        """A snapshot of what the outputs are made of; the job it returns writes them from
+        any thread."""
+        points = list(self.points.points)
+        path = self.path = self.pose.history.path()
+        anchor = self.gps.anchor
+        stations = [(x, y) for x, y, _, _ in self.mission.done.poses]
+        grid, trajectory = await self.maps.snapshot()
+        out_dir = self.out_dir
+
+        def job() -> list[str]:
+            written = write_session(out_dir, points, path, anchor, stations, COLOUR_RANGE_M)
+            if grid is not None:
+                written += [f.name for f in write_map(out_dir, grid, trajectory)]
+            return written
+
+        return job
+
+    async def write(self) -> list[str]:
+        """Write them all; returns the names written. A failure (the directory gone, the
+        card read-only or full) is logged with the path and errno, kept in :attr:`error`,
+        and returns []."""
+        try:
+            written = await off_loop(await self._job())
+        except OSError as exc:
+            error, where = exc.strerror or exc, exc.filename or self.out_dir
+            self.error = f"{error} (errno {exc.errno}) path={where}"
+            log.error(
+                "outputs not written dir=%s error=%s errno=%s path=%s",
+                self.out_dir,
+                error,
+                exc.errno,
+                where,
+            )
+            return []
+        self.error = ""
+        log.info(
+            "outputs written dir=%s points=%d failed=%d",
+            self.out_dir,
+            self.points.points_ok,
+            self.points.steps_failed,
+        )
+        return written
