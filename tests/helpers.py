@@ -49,6 +49,26 @@ def cli(args: list[str], capsys: Any) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
+def seed_calibration(state_dir: Path) -> None:
+    """A compass calibration in ``state_dir``, as a robot calibrated before has one (the
+    emulated compass's hard iron, (30, -12) µT): the daemon starts sweeping at once
+    instead of spinning 5 s to calibrate. The calibration itself is tested elsewhere."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    (state_dir / "compass-calibration.json").write_text(
+        '{"offset_x_ut": 30.0, "offset_y_ut": -12.0, "scale_x": 1.0, "scale_y": 1.0}\n'
+    )
+
+
+def run_config(tmp_path: Path, text: str, *, calibrated: bool = True) -> Path:
+    """``tmp_path/robotd.toml``: ``text`` with the state directory in ``tmp_path/state``
+    (calibrated unless told otherwise)."""
+    config = tmp_path / "robotd.toml"
+    config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + text)
+    if calibrated:
+        seed_calibration(tmp_path / "state")
+    return config
+
+
 def robotd(config: Path, *args: str) -> list[str]:
     """``python -m robot.cli --config CONFIG ARGS...``: robotd as a separate process."""
     return [sys.executable, "-m", "robot.cli", "--config", str(config), *args]
@@ -60,8 +80,7 @@ def daemon_under_systemd(
 ) -> Iterator[tuple[subprocess.Popen[bytes], socket.socket]]:
     """The real daemon process as systemd starts it: NOTIFY_SOCKET on a datagram socket the
     test owns, WATCHDOG_USEC = 1 s (pings every 0.5 s)."""
-    config = tmp_path / "robotd.toml"
-    config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + config_text)
+    config = run_config(tmp_path, config_text)
     path = tmp_path / "notify.sock"
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     server.bind(str(path))
@@ -149,6 +168,8 @@ def raw_viewer(
                 message = json.loads(payload)
                 if isinstance(message, dict) and message.get("op") == "advertise":
                     channels += message["channels"]
+        if channels:
+            break
         with contextlib.suppress(TimeoutError):
             buffer += sock.recv(65536)
     wanted = [c for c in channels if topics is None or c["topic"] in topics]

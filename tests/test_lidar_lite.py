@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import errno
-import time
 from typing import Any
 
 import pytest
@@ -20,6 +19,7 @@ from drivers.lidar_lite import (
     SIG_COUNT_VAL,
     THRESHOLD_BYPASS,
     LidarLiteV3,
+    ReadingProblem,
 )
 
 
@@ -103,24 +103,32 @@ def test_lidar_gives_up_after_bounded_retries_and_counts_consecutive_failures() 
     assert driver.consecutive_failures == 0
 
 
+def _on_manual_time(**emulator: Any) -> tuple[LidarLiteV3, LidarLiteEmulator, ManualTiming]:
+    """Driver and emulator on one manual clock: the driver's polls and sleeps move it."""
+    timing = ManualTiming()
+    bus = EmulatedSMBus()
+    device = LidarLiteEmulator(lambda: 2.5, timing=timing, **emulator)
+    bus.attach(0x62, device)
+    driver = LidarLiteV3(bus, write_settle_s=0.0, backoff_s=0.0, timing=timing)
+    return driver, device, timing
+
+
 def test_lidar_stuck_busy_bit_raises_sensor_timeout_within_its_bound() -> None:
-    driver, _, _ = make(stuck_busy=True)
+    driver, _, timing = _on_manual_time(stuck_busy=True)
     driver.busy_timeout_s = 0.05
-    start = time.monotonic()
     with pytest.raises(SensorTimeout) as caught:
         driver.measure()
-    elapsed = time.monotonic() - start
-    assert 0.05 <= elapsed < 0.5
+    # It gave up once the bound had passed, one poll interval later at most.
+    assert 0.05 <= timing.now_s <= 0.05 + driver.poll_interval_s + 1e-9
     assert isinstance(caught.value, TimeoutError)
     assert isinstance(caught.value, SensorError)
     assert caught.value.retryable
 
 
 def test_lidar_waits_for_the_acquisition_busy_period() -> None:
-    driver, _, _ = make(acquisition_time_s=0.01)
-    start = time.monotonic()
+    driver, _, timing = _on_manual_time(acquisition_time_s=0.01)
     assert driver.measure().ok
-    assert time.monotonic() - start >= 0.01
+    assert 0.01 <= timing.now_s <= 0.01 + driver.poll_interval_s + 1e-9
 
 
 def test_lidar_health_bit_clear_gives_no_distance_with_reason() -> None:
@@ -139,10 +147,10 @@ def test_lidar_no_target_reports_invalid_signal() -> None:
 
 
 def test_lidar_process_error_bit_is_reported() -> None:
-    driver, device, _ = make()
-    original = device._idle_status
-    device._idle_status = lambda: original() | 0x40  # type: ignore[method-assign]
-    assert driver.measure().reason == "process error"
+    driver, _, _ = make(process_error=True)
+    reading = driver.measure()
+    assert reading.problem is ReadingProblem.PROCESS_ERROR
+    assert reading.reason == "process error"
 
 
 def test_lidar_presets_are_written_by_name() -> None:
@@ -169,15 +177,16 @@ def test_lidar_reset_tolerates_its_own_nack_and_waits_22_ms() -> None:
 
 
 def test_lidar_absent_is_sensor_not_found_and_power_up_delay_recovers() -> None:
+    timing = ManualTiming()
     bus = EmulatedSMBus()
-    driver = LidarLiteV3(bus, write_settle_s=0.0, poll_interval_s=0.0, backoff_s=0.0)
+    driver = LidarLiteV3(bus, write_settle_s=0.0, backoff_s=0.0, timing=timing)
     with pytest.raises(SensorNotFound) as caught:
         driver.unit_id()
     assert isinstance(caught.value, LookupError)
-    device = LidarLiteEmulator(lambda: 1.0, power_up_delay_s=0.05)
+    device = LidarLiteEmulator(lambda: 1.0, power_up_delay_s=0.05, timing=timing)
     bus.attach(0x62, device)
     assert not driver.measure().ok
-    time.sleep(0.06)
+    timing.sleep(0.06)
     assert driver.unit_id() == device.unit_id
     assert driver.measure().ok
 

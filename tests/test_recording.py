@@ -23,7 +23,7 @@ from services.recording import (
     RecordingSettings,
     read_recording,
 )
-from tests.helpers import robotd
+from tests.helpers import robotd, run_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_SWEEP = (
@@ -138,8 +138,7 @@ def test_replay_of_a_sim_run_gives_the_same_cloud_bit_for_bit(tmp_path: Path) ->
 
 
 def _start(tmp_path: Path, extra: str) -> subprocess.Popen[str]:
-    config = tmp_path / "robotd.toml"
-    config.write_text(f'[robot]\nstate_dir = "{tmp_path / "state"}"\n' + SWEEP + extra)
+    config = run_config(tmp_path, SWEEP + extra)
     return subprocess.Popen(
         robotd(config, "run", "--out", str(tmp_path / "out")),
         stdout=subprocess.PIPE,
@@ -195,11 +194,9 @@ def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> 
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     server.bind(str(notify))
     server.settimeout(0.2)
-    config = tmp_path / "robotd.toml"
-    config.write_text(
-        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
-        + SMALL_SWEEP
-        + '[stream]\nenabled = false\n[emulation]\nfaults = ["recording.disk_full"]\n'
+    config = run_config(
+        tmp_path,
+        SMALL_SWEEP + '[stream]\nenabled = false\n[emulation]\nfaults = ["recording.disk_full"]\n',
     )
     statuses: list[str] = []
     done = threading.Event()

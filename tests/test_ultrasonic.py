@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import time
+import threading
 
 import pytest
 from gpiozero.pins.mock import MockFactory
 
 from drivers.emulated.gpio import EchoTriggerPin
+from drivers.emulated.timing import ManualTiming
 from drivers.ultrasonic import Ultrasonic
 
 
@@ -35,33 +36,54 @@ def test_ultrasonic_measures_the_echo(pin_factory: MockFactory) -> None:
     us.close()
 
 
-def test_ultrasonic_unplugged_gives_no_reading_within_bound_without_blocking_the_loop(
+def test_ultrasonic_unplugged_gives_no_reading_within_its_bound(
     pin_factory: MockFactory,
 ) -> None:
-    us = sensor(pin_factory, 1.0, plugged=False)
+    pin_factory.pin(25)
+    pin_factory.pin(24, pin_class=EchoTriggerPin, echo_pin=None, range_at=lambda: 1.0)
+    timing = ManualTiming()
+    us = Ultrasonic("front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing)
+    reading = us.read()
+    assert reading.reason == "no echo"
+    assert timing.now_s <= 0.06 + 1e-9  # the rising edge's wait is the whole bound
+    us.close()
 
-    async def scenario() -> tuple[float, int, str]:
+
+class _HeldTiming(ManualTiming):
+    """Edge waits that return (with no edge) only when the test lets them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waiting = threading.Event()
+        self.release = threading.Event()
+
+    def wait(self, event: threading.Event, timeout: float) -> bool:
+        self.waiting.set()
+        self.release.wait(10.0)
+        return super().wait(event, timeout)
+
+
+def test_a_read_in_its_worker_thread_leaves_the_event_loop_running(
+    pin_factory: MockFactory,
+) -> None:
+    pin_factory.pin(25)
+    pin_factory.pin(24, pin_class=EchoTriggerPin, echo_pin=None, range_at=lambda: 1.0)
+    timing = _HeldTiming()
+    us = Ultrasonic("front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing)
+
+    async def scenario() -> tuple[int, str]:
+        read = asyncio.ensure_future(asyncio.to_thread(us.read))
+        await asyncio.to_thread(timing.waiting.wait, 10.0)
         ticks = 0
-        stop = asyncio.Event()
+        for _ in range(5):  # the loop runs while the sensor waits for its echo
+            await asyncio.sleep(0)
+            ticks += 1
+        assert not read.done()
+        timing.release.set()
+        return ticks, (await read).reason
 
-        async def ticker() -> None:
-            nonlocal ticks
-            while not stop.is_set():
-                ticks += 1
-                await asyncio.sleep(0.005)
-
-        task = asyncio.create_task(ticker())
-        start = time.monotonic()
-        reading = await asyncio.to_thread(us.read)
-        elapsed = time.monotonic() - start
-        stop.set()
-        await task
-        return elapsed, ticks, reading.reason
-
-    elapsed, ticks, reason = asyncio.run(scenario())
-    assert reason == "no echo"
-    assert elapsed < 0.06 + 0.05
-    assert ticks >= 5  # the loop kept running while the sensor waited
+    ticks, reason = asyncio.run(scenario())
+    assert (ticks, reason) == (5, "no echo")
     us.close()
 
 

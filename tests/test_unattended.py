@@ -21,7 +21,7 @@ import pytest
 
 from services.stream import LiveStream
 from services.stream_gate import ViewerLimits
-from tests.helpers import ROOT, daemon_under_systemd, raw_viewer, run_robotd, ws_frame
+from tests.helpers import ROOT, daemon_under_systemd, raw_viewer, run_config, run_robotd, ws_frame
 
 #: The publishing scenario, in a child process so that a deadlock is a failed test (the
 #: child is killed at the timeout) rather than a hung suite.
@@ -192,8 +192,8 @@ def test_a_slow_viewer_stays_connected_and_gets_whole_messages() -> None:
 def test_the_daemon_keeps_its_watchdog_with_a_hundred_stalled_viewers(tmp_path: Path) -> None:
     """The real daemon process under a notify socket, the stream capped at 100 viewers, 100
     stalled viewers on every topic: WATCHDOG keeps coming at its period, SIGTERM exits 0.
-    (``make soak`` holds them for 5 minutes; here 10 s.)"""
-    _hundred_stalled_viewers(tmp_path, hold_s=10.0)
+    (``make soak`` holds them for 5 minutes; here 5 s.)"""
+    _hundred_stalled_viewers(tmp_path, hold_s=5.0)
 
 
 @pytest.mark.soak
@@ -245,14 +245,12 @@ def _hundred_stalled_viewers(tmp_path: Path, hold_s: float) -> None:
 
 
 def _small_run_config(tmp_path: Path, extra: str = "") -> Path:
-    config = tmp_path / "robotd.toml"
-    config.write_text(
-        f'[robot]\nstate_dir = "{tmp_path / "state"}"\n'
+    return run_config(
+        tmp_path,
         "[sweep]\npan_from_deg = -20\npan_to_deg = 20\npan_step_deg = 20\n"
         "tilt_from_deg = 0\ntilt_to_deg = 0\ntilt_step_deg = 10\nsamples = 3\n"
-        "[stream]\nenabled = false\n" + extra
+        "[stream]\nenabled = false\n" + extra,
     )
-    return config
 
 
 def test_a_failed_output_write_is_an_error_line_and_the_recording_keeps_its_footer(

@@ -5,7 +5,7 @@ in metres (None for no target within range); it knows nothing of worlds. It keep
 register map, a busy period per acquisition, the sensor's noise and range limits, and the
 v3's refusal of repeated starts: a combined write+read returns zeros, as on a Raspberry Pi.
 
-Faults: ``stuck_busy`` (the busy bit never clears), ``unhealthy`` (health bit clear),
+Faults: ``stuck_busy`` (the busy bit never clears), ``unhealthy`` (health bit clear), ``process_error`` (STATUS bit 6),
 ``power_up_delay_s`` (NACKs until powered up), and ``present`` (False: NACK everything,
 like an unplugged sensor). Bus-level NACK/EIO come from :class:`BusFaults` on the bus.
 """
@@ -29,6 +29,7 @@ from drivers.lidar_lite import (
     STATUS_BUSY,
     STATUS_HEALTHY,
     STATUS_INVALID_SIGNAL,
+    STATUS_PROCESS_ERROR,
     UNIT_ID_HIGH,
 )
 from drivers.timing import SYSTEM, Timing
@@ -76,6 +77,7 @@ class LidarLiteEmulator(I2CDevice):
         busy_polls: int = 1,
         stuck_busy: bool = False,
         unhealthy: bool = False,
+        process_error: bool = False,
         power_up_delay_s: float = 0.0,
         present: bool = True,
         unit_id: int = 0x4C33,
@@ -90,6 +92,7 @@ class LidarLiteEmulator(I2CDevice):
         self.busy_polls = busy_polls
         self.stuck_busy = stuck_busy
         self.unhealthy = unhealthy
+        self.process_error = process_error
         self.present = present
         self.unit_id = unit_id
         self._clock = timing.monotonic
@@ -112,7 +115,8 @@ class LidarLiteEmulator(I2CDevice):
         self.registers[UNIT_ID_HIGH + 1] = self.unit_id & 0xFF
 
     def _idle_status(self) -> int:
-        return 0 if self.unhealthy else STATUS_HEALTHY
+        status = 0 if self.unhealthy else STATUS_HEALTHY
+        return status | STATUS_PROCESS_ERROR if self.process_error else status
 
     def check_ready(self) -> None:
         if not self.present:
