@@ -18,6 +18,9 @@ fits an axis-aligned ellipse to samples from a full turn by least squares and gi
 per-axis offsets and scales; ``robotd calibrate compass`` runs that turn and stores the result.
 
 Datasheets: HMC5883L (Honeywell, 3-axis digital compass IC); QMC5883L datasheet 1.0 (QST, 2016).
+
+Why one module: one module per part. The two chips are sold as one part ("HMC5883L"
+boards mostly carry a QMC5883L), so one module probes for either and drives both.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.bus import I2CBus
-from drivers.errors import BusError, SensorNotFound
+from drivers.errors import BusError, SensorNotFound, SensorTimeout
 from drivers.timing import SYSTEM, Timing, monotonic_ns
 
 log = logging.getLogger("robotd.compass")
@@ -43,6 +46,8 @@ QMC5883P_ADDRESS = 0x2C  # newer clone with yet another map; logged, not driven
 # HMC5883L registers and values (datasheet).
 HMC_CRA, HMC_CRB, HMC_MR, HMC_DATA, HMC_SR, HMC_ID = 0x00, 0x01, 0x02, 0x03, 0x09, 0x0A
 HMC_IDENTIFICATION = b"H43"
+#: Status register: RDY, set when all six data registers hold a new sample.
+HMC_SR_RDY = 0x01
 HMC_OVERFLOW = -4096
 #: Gain code (CRB bits 7-5) to LSb per gauss.
 HMC_GAIN_LSB_PER_GAUSS = {0: 1370, 1: 1090, 2: 820, 3: 660, 4: 440, 5: 390, 6: 330, 7: 230}
@@ -56,12 +61,17 @@ QMC_DATA, QMC_STATUS, QMC_CONTROL1, QMC_CONTROL2, QMC_SET_RESET, QMC_CHIP_ID = (
     0x0B,
     0x0D,
 )
-QMC_STATUS_DRDY, QMC_STATUS_OVL = 0x01, 0x02
+#: Status: DRDY (a new sample; cleared by reading the data), OVL (an axis overflowed),
+#: DOR (a sample was skipped: the previous one was never read).
+QMC_STATUS_DRDY, QMC_STATUS_OVL, QMC_STATUS_DOR = 0x01, 0x02, 0x04
+#: Chip ID register's value.
+QMC_IDENTIFICATION = b"\xff"
 QMC_SOFT_RESET = 0x80
 QMC_INT_DISABLE = 0x01
-#: control 1: OSR 512 (00), RNG ±8 G (01) so motors do not saturate it, ODR 10 Hz (QST's
-#: compassing recommendation), MODE continuous (01).
-QMC_CONTROL1_VALUE = (0b00 << 6) | (0b01 << 4) | (0b00 << 2) | 0b01
+#: control 1: OSR 512 (00), RNG ±8 G (01) so motors do not saturate it, ODR 50 Hz (01)
+#: (QST suggests 10 Hz for a still compass; on a turning robot a 10 Hz sample is up to
+#: 100 ms, several degrees, old when read), MODE continuous (01).
+QMC_CONTROL1_VALUE = (0b00 << 6) | (0b01 << 4) | (0b01 << 2) | 0b01
 QMC_LSB_PER_GAUSS = 3000
 
 
@@ -115,7 +125,8 @@ def fit_calibration(samples: Sequence[tuple[float, float]]) -> CompassCalibratio
     covered = np.unique(np.floor((angles + math.pi) / (2 * math.pi) * 36).astype(int)).size
     if covered < 27:
         raise ValueError(
-            f"compass calibration readings cover {covered * 10} degrees of the turn; need 270"
+            f"compass calibration readings cover {covered * 10} degrees of the turn; need 270 "
+            "(turn slower, or more turns: a reading every 10 degrees is needed)"
         )
     design = np.column_stack([x * x, y * y, x, y])
     (a, c, d, e), *_ = np.linalg.lstsq(design, np.ones_like(x), rcond=None)
@@ -143,10 +154,19 @@ def heading_deg(
 
 
 class Compass:
-    """Common interface of the two chips."""
+    """Common interface of the two chips.
+
+    Both run in continuous mode and say when a new sample is in their data registers (the
+    data-ready bit): :meth:`poll_field` looks once and returns None when there is nothing
+    new, :meth:`read_field` waits for the next sample, at most ``ready_timeout_s`` (three
+    sample periods unless given), polling every fifth of a period. Reading the same
+    registers again without data-ready would give the previous sample as if it were new.
+    """
 
     chip = ""
     default_address = QMC5883L_ADDRESS
+    #: The output data rate this driver configures, samples per second.
+    output_rate_hz = 50.0
 
     def __init__(
         self,
@@ -155,6 +175,7 @@ class Compass:
         *,
         declination_deg: float = 0.0,
         calibration: CompassCalibration | None = None,
+        ready_timeout_s: float | None = None,
         lock: threading.Lock | threading.RLock | None = None,
         timing: Timing = SYSTEM,
     ) -> None:
@@ -162,6 +183,9 @@ class Compass:
         self.address = self.default_address if address is None else address
         self.declination_deg = declination_deg
         self.calibration = calibration or CompassCalibration()
+        period_s = 1.0 / self.output_rate_hz
+        self.ready_timeout_s = 3 * period_s if ready_timeout_s is None else ready_timeout_s
+        self.poll_s = period_s / 5
         self._lock = lock if lock is not None else threading.RLock()
         self.timing = timing
         #: Readings refused because an axis overflowed.
@@ -169,17 +193,48 @@ class Compass:
         #: The raw field of the last reading :meth:`read_heading` used (for the recording).
         self.last_field: MagneticField | None = None
 
+    def identify(self) -> bytes:
+        """The chip's identification register(s), as bytes."""
+        raise NotImplementedError
+
     def configure(self) -> None:
         raise NotImplementedError
 
-    def read_field(self) -> MagneticField:
+    def _poll(self) -> MagneticField | None:
+        """One data-ready check and, when set, the sample (the bus lock held)."""
         raise NotImplementedError
 
+    def poll_field(self) -> MagneticField | None:
+        """The new sample if the chip has one, else None (one status read, no waiting)."""
+        with self._lock:
+            field = self._poll()
+        if field is not None and field.overflow:
+            self.overflows += 1
+        return field
+
+    def read_field(self) -> MagneticField:
+        """The next new sample; raises :class:`SensorTimeout` if data-ready does not come
+        within ``ready_timeout_s`` (the chip is not in continuous mode, or has stopped)."""
+        deadline = self.timing.monotonic() + self.ready_timeout_s
+        while True:
+            field = self.poll_field()
+            if field is not None:
+                return field
+            if self.timing.monotonic() >= deadline:
+                raise SensorTimeout(
+                    f"{self.chip} at {self.address:#04x}: no new sample within "
+                    f"{self.ready_timeout_s * 1000:.0f} ms (data-ready never set)",
+                    part="compass",
+                )
+            self.timing.sleep(self.poll_s)
+
     def read_heading(self, samples: int = 8) -> float | None:
-        """Heading from the mean of ``samples`` readings, degrees; None if all overflowed.
+        """Heading from the mean of the next ``samples`` readings, degrees; None if all
+        overflowed.
 
         One reading carries the chip's noise (about 0.2 µT RMS, 0.5° on a 25 µT horizontal
-        field); a stationary robot averages eight (0.8 s at the QMC's 10 Hz).
+        field); a stationary robot averages eight (0.16 s at the QMC's 50 Hz), each a new
+        sample.
         """
         xs, ys = [], []
         for _ in range(samples):
@@ -210,8 +265,8 @@ class HMC5883L(Compass):
     """Honeywell HMC5883L: X, Z, Y order, big-endian, 12-bit, -4096 on overflow."""
 
     chip = "HMC5883L"
-
     default_address = HMC5883L_ADDRESS
+    output_rate_hz = 15.0  # CRA 0x70
 
     def __init__(
         self,
@@ -250,17 +305,17 @@ class HMC5883L(Compass):
             except OSError as exc:
                 raise self._bus_error(exc, "configure") from exc
 
-    def read_field(self) -> MagneticField:
-        with self._lock:
-            try:
-                # All six data registers in one burst: a partial read sets LOCK.
-                raw = self._bus.read_i2c_block_data(self.address, HMC_DATA, 6)
-            except OSError as exc:
-                raise self._bus_error(exc, "data read") from exc
+    def _poll(self) -> MagneticField | None:
+        try:
+            ready = self._bus.read_byte_data(self.address, HMC_SR) & HMC_SR_RDY
+            if not ready:
+                return None
+            # All six data registers in one burst: a partial read sets LOCK.
+            raw = self._bus.read_i2c_block_data(self.address, HMC_DATA, 6)
+        except OSError as exc:
+            raise self._bus_error(exc, "data read") from exc
         x, z, y = (_int16_be(raw[i], raw[i + 1]) for i in (0, 2, 4))
         overflow = HMC_OVERFLOW in (x, y, z)
-        if overflow:
-            self.overflows += 1
         scale = 100.0 / HMC_GAIN_LSB_PER_GAUSS[self.gain]
         return MagneticField(monotonic_ns(self.timing), x * scale, y * scale, z * scale, overflow)
 
@@ -269,10 +324,11 @@ class QMC5883L(Compass):
     """QST QMC5883L: X, Y, Z order, little-endian, 16-bit, OVL flag in status."""
 
     chip = "QMC5883L"
+    output_rate_hz = 50.0  # control 1's ODR
 
-    def identify(self) -> int:
+    def identify(self) -> bytes:
         with self._lock:
-            return self._bus.read_byte_data(self.address, QMC_CHIP_ID)
+            return bytes([self._bus.read_byte_data(self.address, QMC_CHIP_ID)])
 
     def configure(self) -> None:
         """Soft reset, interrupt pin off, SET/RESET period 0x01 (QST), then continuous mode."""
@@ -285,17 +341,16 @@ class QMC5883L(Compass):
             except OSError as exc:
                 raise self._bus_error(exc, "configure") from exc
 
-    def read_field(self) -> MagneticField:
-        with self._lock:
-            try:
-                status = self._bus.read_byte_data(self.address, QMC_STATUS)
-                raw = self._bus.read_i2c_block_data(self.address, QMC_DATA, 6)
-            except OSError as exc:
-                raise self._bus_error(exc, "data read") from exc
+    def _poll(self) -> MagneticField | None:
+        try:
+            status = self._bus.read_byte_data(self.address, QMC_STATUS)
+            if not status & QMC_STATUS_DRDY:
+                return None
+            raw = self._bus.read_i2c_block_data(self.address, QMC_DATA, 6)
+        except OSError as exc:
+            raise self._bus_error(exc, "data read") from exc
         x, y, z = (_int16_le(raw[i], raw[i + 1]) for i in (0, 2, 4))
         overflow = bool(status & QMC_STATUS_OVL) or any(abs(v) >= 32767 for v in (x, y, z))
-        if overflow:
-            self.overflows += 1
         scale = 100.0 / QMC_LSB_PER_GAUSS
         return MagneticField(monotonic_ns(self.timing), x * scale, y * scale, z * scale, overflow)
 
@@ -316,9 +371,9 @@ def probe_compass(
     :raises SensorNotFound: neither chip answers with its identification.
     """
     found: list[str] = []
-    candidates: list[tuple[str, type[HMC5883L] | type[QMC5883L], object]] = [
+    candidates: list[tuple[str, type[HMC5883L] | type[QMC5883L], bytes]] = [
         ("hmc5883l", HMC5883L, HMC_IDENTIFICATION),
-        ("qmc5883l", QMC5883L, 0xFF),
+        ("qmc5883l", QMC5883L, QMC_IDENTIFICATION),
     ]
     for name, cls, expected in candidates:
         if chip not in ("auto", name):

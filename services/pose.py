@@ -1,4 +1,5 @@
-"""The pose service: wheel ticks every 20 ms, the compass every 100 ms, a pose history.
+"""The pose service: wheel ticks every 20 ms, the compass every 100 ms (its newest sample,
+at most 20 ms old at 50 Hz; none when it has nothing new), a pose history.
 
 The local frame: origin at the robot's start position, x east, y north. The start yaw
 comes from the first good compass reading, so "east" is the compass's east (true east
@@ -50,7 +51,9 @@ class PoseService:
     def _now_ns(self) -> int:
         return int(asyncio.get_running_loop().time() * 1e9)
 
-    async def read_compass_once(self) -> None:
+    async def read_compass_once(self, *, wait: bool = True) -> None:
+        """Take the compass's heading into the estimate. ``wait``: for its next sample
+        (bounded by the driver); otherwise only if it has one the estimate has not had."""
         if self.compass is None:
             if self.estimator.yaw_rad is None:
                 self.recorder.record("/raw/compass", self._now_ns(), {"absent": True})
@@ -58,24 +61,24 @@ class PoseService:
             return
         compass = self.compass
         try:
-            heading = await self.i2c.call(compass.read_heading, 1)
+            field = await self.i2c.call(compass.read_field if wait else compass.poll_field)
         except SensorError as exc:
             self.compass_errors += 1
             log.warning("compass read failed error=%s", exc)
             return
+        if field is None:
+            return  # no new sample since the last look
+        heading = compass.heading(field)
         if heading is None:
             self.compass_overflows += 1
             log.warning("compass overflow: heading skipped")
             return
         now_ns = self._now_ns()
-        field = compass.last_field
+        compass.last_field = field
         self.recorder.record(
             "/raw/compass",
             now_ns,
-            {
-                "heading_deg": heading,
-                "field_ut": None if field is None else [field.x_ut, field.y_ut, field.z_ut],
-            },
+            {"heading_deg": heading, "field_ut": [field.x_ut, field.y_ut, field.z_ut]},
         )
         self.estimator.compass(math.radians(90.0 - heading), now_ns)
 
@@ -102,7 +105,7 @@ class PoseService:
         next_compass = loop.time()
         while True:
             if loop.time() >= next_compass:
-                await self.read_compass_once()
+                await self.read_compass_once(wait=False)
                 next_compass += self.compass_period_s
             if self.estimator.yaw_rad is not None:
                 self.update_wheels()

@@ -19,12 +19,16 @@ from drivers.compass import (
 )
 from drivers.emulated.compass import HMC5883LEmulator, QMC5883LEmulator
 from drivers.emulated.smbus import EmulatedSMBus
-from drivers.errors import SensorNotFound
+from drivers.emulated.timing import ManualTiming
+from drivers.errors import SensorNotFound, SensorTimeout
 from services.export import atomic_write
 
 EARTH_UT = 22.0  # horizontal component
 HARD_IRON_UT = (30.0, -18.0)  # 30 µT and more: larger than the Earth's field itself
 SOFT_IRON = (1.08, 0.93)
+#: The chips' sample clock and the drivers' waits, on manual time: a wait for data-ready
+#: moves it, no test sleeps.
+CLOCK = ManualTiming()
 
 
 class Turntable:
@@ -51,8 +55,8 @@ def test_compass_heading_within_1_degree_after_calibration(chip: str) -> None:
     if chip == "hmc5883l":
         bus.attach(0x1E, HMC5883LEmulator(table.field, noise_ut=0.2, seed=1))
     else:
-        bus.attach(0x0D, QMC5883LEmulator(table.field, noise_ut=0.2, seed=1))
-    compass = probe_compass(bus)
+        bus.attach(0x0D, QMC5883LEmulator(table.field, noise_ut=0.2, seed=1, timing=CLOCK))
+    compass = probe_compass(bus, timing=CLOCK)
     assert compass.chip.lower() == chip
     samples = []
     for step in range(0, 450, 5):  # a turn and a quarter, as `robotd calibrate compass` does
@@ -91,8 +95,8 @@ def test_hmc5883l_axis_order_and_big_endian() -> None:
 
 def test_qmc5883l_axis_order_little_endian() -> None:
     bus = EmulatedSMBus()
-    bus.attach(0x0D, QMC5883LEmulator(lambda: (10.0, -20.0, 30.0)))
-    compass = QMC5883L(bus)
+    bus.attach(0x0D, QMC5883LEmulator(lambda: (10.0, -20.0, 30.0), timing=CLOCK))
+    compass = QMC5883L(bus, timing=CLOCK)
     compass.configure()
     field = compass.read_field()
     assert (field.x_ut, field.y_ut, field.z_ut) == pytest.approx((10.0, -20.0, 30.0), abs=0.05)
@@ -148,3 +152,58 @@ def test_calibration_rejects_a_partial_turn() -> None:
     ]
     with pytest.raises(ValueError, match="need 270"):
         fit_calibration(samples)
+
+
+def _qmc() -> tuple[QMC5883L, QMC5883LEmulator, ManualTiming, EmulatedSMBus]:
+    timing = ManualTiming()
+    bus = EmulatedSMBus()
+    chip = QMC5883LEmulator(lambda: (10.0, -20.0, 30.0), timing=timing)
+    bus.attach(0x0D, chip)
+    compass = probe_compass(bus, timing=timing)
+    assert isinstance(compass, QMC5883L)
+    return compass, chip, timing, bus
+
+
+def test_a_qmc_sample_is_read_once_and_the_next_comes_a_period_later() -> None:
+    compass, chip, timing, _bus = _qmc()
+    assert compass.identify() == b"\xff"  # bytes, as the HMC's b"H43"
+    assert compass.poll_field() is None  # configured just now: no sample yet
+    timing.sleep(0.02)  # one period at 50 Hz
+    first = compass.poll_field()
+    assert first is not None and chip.samples == 1
+    assert compass.poll_field() is None  # the same sample is not new again
+    timing.sleep(0.019)
+    assert compass.poll_field() is None
+    timing.sleep(0.002)
+    assert compass.poll_field() is not None and chip.samples == 2
+
+
+def test_read_field_waits_for_data_ready_within_its_bound() -> None:
+    compass, chip, timing, _bus = _qmc()
+    start = timing.now_s
+    compass.read_field()
+    assert 0.02 <= timing.now_s - start <= 0.02 + compass.poll_s + 1e-9
+    heading_start = timing.now_s
+    compass.read_heading(samples=8)  # eight new samples: eight periods
+    assert chip.samples == 9
+    assert timing.now_s - heading_start == pytest.approx(8 * 0.02, abs=compass.poll_s)
+
+
+def test_a_skipped_qmc_sample_sets_dor_and_reading_clears_it() -> None:
+    compass, _chip, timing, bus = _qmc()
+    timing.sleep(0.05)  # two samples made, none read
+    status = bus.read_byte_data(0x0D, 0x06)
+    assert status & 0x01 and status & 0x04  # DRDY and DOR
+    assert compass.poll_field() is not None
+    assert bus.read_byte_data(0x0D, 0x06) & 0x05 == 0
+
+
+def test_a_qmc_in_standby_times_out_instead_of_repeating_its_last_sample() -> None:
+    compass, _chip, timing, bus = _qmc()
+    timing.sleep(0.02)
+    assert compass.poll_field() is not None
+    bus.write_byte_data(0x0D, 0x09, 0x00)  # control 1: standby
+    start = timing.now_s
+    with pytest.raises(SensorTimeout, match="data-ready never set"):
+        compass.read_field()
+    assert timing.now_s - start <= compass.ready_timeout_s + compass.poll_s + 1e-9

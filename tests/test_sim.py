@@ -81,7 +81,9 @@ def test_same_seed_same_cloud_bit_for_bit(
 @pytest.mark.parametrize("name", ["trees", "hall", "yard"])
 def test_every_scenario_runs_to_completion_against_its_truth(name: str, tmp_path: Path) -> None:
     summary = short_run(tmp_path, name)
-    assert summary["points"] >= 100
+    # Outdoors about a third of the steps have a target within 40 m (yard: 93-105 of 285
+    # over seeds 0-2, depending on where the robot ends up facing).
+    assert summary["points"] >= 90
     # The only failures are steps that see nothing within 40 m (the sky outdoors).
     assert set(summary["failures"]) <= {"no valid sample: invalid signal"}
     if name == "hall":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable
+from typing import ClassVar
 
 from drivers.compass import (
     HMC_CRB,
@@ -26,10 +27,12 @@ from drivers.compass import (
     QMC_DATA,
     QMC_SOFT_RESET,
     QMC_STATUS,
+    QMC_STATUS_DOR,
     QMC_STATUS_DRDY,
     QMC_STATUS_OVL,
 )
 from drivers.emulated.smbus import I2CDevice, nack
+from drivers.timing import SYSTEM, Timing
 
 Field = tuple[float, float, float]
 
@@ -97,7 +100,31 @@ class HMC5883LEmulator(_CompassEmulator):
 
 
 class QMC5883LEmulator(_CompassEmulator):
-    """QMC5883L at 0x0D. A new sample is latched when the status register is read."""
+    """QMC5883L at 0x0D, as strict as the chip about time.
+
+    In continuous mode it makes a sample every output period (10, 50, 100 or 200 Hz from
+    control 1's ODR bits), counted from the moment the mode was set, on ``timing``'s
+    clock. A new sample sets DRDY; reading a data register clears DRDY and DOR; a sample
+    made while the previous one was unread sets DOR. Between samples the data registers
+    keep the old one and DRDY stays clear, however often the status is read.
+    """
+
+    #: Control 1's ODR bits (3-2) to samples per second.
+    RATES_HZ: ClassVar[dict[int, float]] = {0: 10.0, 1: 50.0, 2: 100.0, 3: 200.0}
+
+    def __init__(
+        self,
+        field_at: Callable[[], Field],
+        *,
+        noise_ut: float = 0.0,
+        present: bool = True,
+        seed: int = 0,
+        timing: Timing = SYSTEM,
+    ) -> None:
+        self._clock = timing.monotonic
+        self._mode_since_s = 0.0
+        self._made = 0
+        super().__init__(field_at, noise_ut=noise_ut, present=present, seed=seed)
 
     def power_on(self) -> None:
         self.registers[QMC_CHIP_ID] = 0xFF
@@ -108,21 +135,36 @@ class QMC5883LEmulator(_CompassEmulator):
     def on_register_write(self, register: int, value: int) -> None:
         if register == QMC_CONTROL2 and value & QMC_SOFT_RESET:
             self.registers[0x00:0x0D] = bytes(13)
+            self.registers[QMC_CHIP_ID] = 0xFF
             return
         self.registers[register] = value
+        if register == QMC_CONTROL1:
+            self._mode_since_s, self._made = self._clock(), 0
 
     def on_register_read(self, register: int) -> int:
-        if register == QMC_STATUS:
-            self._latch()
-        return self.registers[register]
+        if register in (QMC_STATUS, QMC_DATA):  # the chip writes new samples meanwhile
+            self._catch_up()
+        value = self.registers[register]
+        if QMC_DATA <= register < QMC_DATA + 6:
+            self.registers[QMC_STATUS] &= ~(QMC_STATUS_DRDY | QMC_STATUS_DOR) & 0xFF
+        return value
 
-    def _latch(self) -> None:
-        continuous = self.registers[QMC_CONTROL1] & 0x03 == 0x01
-        if not continuous:
-            self.registers[QMC_STATUS] = 0
+    def _catch_up(self) -> None:
+        """Make the samples the chip would have made by now (only the last one is kept)."""
+        control = self.registers[QMC_CONTROL1]
+        if control & 0x03 != 0x01:  # standby: nothing new
             return
+        period_s = 1.0 / self.RATES_HZ[(control >> 2) & 0x03]
+        due = int((self._clock() - self._mode_since_s) / period_s)
+        if due <= self._made:
+            return
+        skipped = due - self._made > 1 or self.registers[QMC_STATUS] & QMC_STATUS_DRDY
+        self._made = due
+        self._latch(dor=bool(skipped))
+
+    def _latch(self, *, dor: bool) -> None:
         lsb_per_ut = (12000 if (self.registers[QMC_CONTROL1] >> 4) & 0x03 == 0 else 3000) / 100.0
-        status = QMC_STATUS_DRDY
+        status = QMC_STATUS_DRDY | (QMC_STATUS_DOR if dor else 0)
         for i, value in enumerate(self._sample()):
             c = round(value * lsb_per_ut)
             if not -32768 < c < 32767:

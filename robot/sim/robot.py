@@ -189,7 +189,7 @@ class SimRobot:
 
             self.bus.before_transaction = hang
         self.compass = QMC5883LEmulator(
-            self._field, noise_ut=self.params.compass_noise_ut, seed=seed + 1
+            self._field, noise_ut=self.params.compass_noise_ut, seed=seed + 1, timing=timing
         )
         self._compass_overflow = "compass.overflow" in faults
         if "compass.absent" not in faults:
