@@ -30,6 +30,12 @@ class WheelEncoder:
         self._sign = -1 if invert else 1
 
     @property
+    def device(self) -> Any:
+        """The gpiozero ``RotaryEncoder`` counting the edges (its ``pin_factory`` says whose
+        pins)."""
+        return self._device
+
+    @property
     def ticks(self) -> int:
         # gpiozero updates steps from its callback thread with a single int store.
         return self._sign * int(self._device.steps)

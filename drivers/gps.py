@@ -246,6 +246,11 @@ class GpsReceiver:
         #: The raw bytes of the last poll, as received (for the recording).
         self.last_chunk = b""
 
+    @property
+    def port(self) -> SerialPort:
+        """The serial port read (``port.port`` is its device name)."""
+        return self._port
+
     def poll(self) -> list[GpsFix]:
         waiting = self._port.in_waiting
         chunk = self._port.read(max(1, min(waiting, 4096)))

@@ -132,6 +132,11 @@ class PanTiltServo:
         self.arrival_s = 0.0
         self.released = True
 
+    @property
+    def output(self) -> _Output:
+        """What makes the pulses: a gpiozero servo on a pin, or a PCA9685 channel."""
+        return self._output
+
     @classmethod
     def on_gpio(
         cls,

@@ -134,6 +134,10 @@ class RateLimitFilter(logging.Filter):
         self._seen: OrderedDict[tuple[object, ...], _Seen] = OrderedDict()
         self._lock = threading.Lock()
 
+    def __len__(self) -> int:
+        """How many kinds of line it remembers now (at most ``max_keys``)."""
+        return len(self._seen)
+
     @staticmethod
     def key(record: logging.LogRecord) -> tuple[object, ...] | None:
         """What alike records share, or None for a record never held back."""

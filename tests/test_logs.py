@@ -185,4 +185,4 @@ def test_the_rate_limit_keeps_a_bounded_store_for_any_number_of_distinct_lines()
                 "robotd.x", logging.WARNING, "%s %s %s", words[n % 8], words[(n // 8) % 8], str(n)
             )
         )
-        assert len(limit._seen) <= 64
+        assert len(limit) <= 64

@@ -71,7 +71,7 @@ def test_window_update_equals_whole_grid(field: str) -> None:
     # Eq. 1 kept only on the windows scans touched == Eq. 1 over the whole grid.
     np.testing.assert_allclose(grid.inhibited, lateral_inhibition(grid.evidence), atol=1e-6)
     whole = copy.deepcopy(grid)
-    whole._refresh(0, 0, *whole.shape)
+    whole.refilter()
     for level, (windowed, full) in enumerate(zip(grid.pyramid, whole.pyramid, strict=True)):
         np.testing.assert_allclose(windowed, full, atol=1e-6, err_msg=f"level {level}")
 

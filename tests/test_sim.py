@@ -115,10 +115,11 @@ def test_simulated_sensors_run_the_real_drivers(tmp_path: Path) -> None:
         assert reading.ok and sim.bus.transactions[0x62] >= 4 and sim.lidar.commands
         assert sim.lidar.repeated_start_reads == 0
         assert robot.gps is not None and sim.gps_port.startswith("/dev/pts/")
-        assert robot.gps._port.port == sim.gps_port  # type: ignore[attr-defined]
-        assert isinstance(robot.left_encoder._device, RotaryEncoder)  # type: ignore[union-attr]
-        assert isinstance(robot.left_encoder._device.pin_factory, SimPinFactory)  # type: ignore[union-attr]
-        assert robot.pan is not None and isinstance(robot.pan._output.device, AngularServo)  # type: ignore[attr-defined]
+        assert robot.gps.port.port == sim.gps_port  # type: ignore[attr-defined]
+        assert robot.left_encoder is not None
+        assert isinstance(robot.left_encoder.device, RotaryEncoder)
+        assert isinstance(robot.left_encoder.device.pin_factory, SimPinFactory)
+        assert robot.pan is not None and isinstance(robot.pan.output.device, AngularServo)  # type: ignore[attr-defined]
         robot.pan.move_to(30.0)
         assert sim.pin_factory.pin(config.pan.pin).frequency == 50
     finally:

@@ -298,6 +298,11 @@ class OccupancyGrid:
         weight = np.concatenate(((1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv))
         self.hits[r0:r1, c0:c1] += np.bincount(index, weight, minlength=h * w).reshape(h, w)
 
+    def refilter(self) -> None:
+        """Recompute the inhibited map and the matching pyramid over the whole grid: what
+        the windowed updates after each scan must equal (they are exact, and cheaper)."""
+        self._refresh(0, 0, *self.shape)
+
     def _refresh(self, r0: int, c0: int, r1: int, c1: int) -> None:
         """Recompute the inhibited map and the matching pyramid over a changed window."""
         rows, cols = self.shape
