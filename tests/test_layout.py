@@ -114,3 +114,22 @@ def test_the_papers_are_cited_by_their_authors_and_nothing_points_outside() -> N
     assert not wrong, wrong
     references = (ROOT / "docs" / "references.md").read_text(encoding="utf-8")
     assert "Açıkel" in references and "Toda" in references
+
+
+def test_the_readme_is_short_starts_with_the_two_commands_and_its_links_resolve() -> None:
+    import re
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    lines = readme.splitlines()
+    assert len(lines) <= 170, len(lines)
+    top = "\n".join(lines[:25])
+    assert "make run" in top and "make test" in top
+    documents = ["docs/mapping.md", "docs/operations.md", "docs/formats.md", "bench/README.md"]
+    for document in documents:
+        assert f"]({document})" in readme, document
+    for source in ["README.md", *documents, "docs/references.md"]:
+        text = (ROOT / source).read_text(encoding="utf-8")
+        for target in re.findall(r"\]\(([^)#]+)\)", text):
+            if "://" in target:
+                continue
+            assert (ROOT / source).parent.joinpath(target).resolve().exists(), (source, target)
