@@ -181,33 +181,25 @@ def test_the_daemon_refuses_to_run_the_real_robot_as_root(tmp_path: Path) -> Non
 
 
 def test_a_wedged_i2c_bus_stops_the_watchdog_and_sigterm_still_exits(tmp_path: Path) -> None:
-    pings: list[float] = []
-    statuses: list[str] = []
+    messages: list[str] = []  # in the order the daemon sent them
     config = '[stream]\nenabled = false\n[emulation]\nfaults = ["i2c.wedged"]\n'
+    stuck = "STATUS=DEGRADED: i2c bus stuck"
     with daemon_under_systemd(tmp_path, config) as (process, server):
-        start = time.monotonic()
-        # Until STATUS says the bus is stuck and no ping has come for 3 s (six periods),
-        # or 20 s: the end of the pings is what is tested.
-        while time.monotonic() - start < 20:
-            now = time.monotonic() - start
-            stuck = any(s.startswith("STATUS=DEGRADED: i2c bus stuck") for s in statuses)
-            if stuck and pings and now - pings[-1] > 3.0:
-                break
+        # The bus wedges 3 s in. Until STATUS has said so three times (three seconds of the
+        # supervisor running on), or 30 s; pytest-timeout bounds the rest.
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and sum(m.startswith(stuck) for m in messages) < 3:
             try:
-                message = server.recv(4096)
+                messages.append(server.recv(4096).decode())
             except TimeoutError:
                 continue
-            if message == b"WATCHDOG=1":
-                pings.append(time.monotonic() - start)
-            elif message.startswith(b"STATUS="):
-                statuses.append(message.decode())
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=10)
-    assert pings, "no watchdog pings before the wedge"
-    # The bus wedges 3 s in; 2 watchdog periods (1 s) later the pings stop for good.
-    assert pings[-1] < 8.0, pings
-    # And STATUS says so, rather than "lidar ok, i2c errors 0".
-    assert any(s.startswith("STATUS=DEGRADED: i2c bus stuck") for s in statuses), statuses[-3:]
+    first_stuck = next(i for i, m in enumerate(messages) if m.startswith(stuck))
+    # Pings before the wedge, none once the worker is stuck: withheld (after two periods)
+    # before STATUS calls the bus stuck (after 2 s), and never again.
+    assert "WATCHDOG=1" in messages[:first_stuck], messages[:first_stuck]
+    assert "WATCHDOG=1" not in messages[first_stuck:], messages[first_stuck:]
     assert process.returncode == 0
 
 

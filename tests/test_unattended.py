@@ -8,6 +8,7 @@ forever; viewers without number or size limits.
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import socket
@@ -211,7 +212,7 @@ def _hundred_stalled_viewers(tmp_path: Path, hold_s: float) -> None:
         "[sweep]\npan_step_deg = 2\ntilt_from_deg = 0\ntilt_to_deg = 30\ntilt_step_deg = 2\n"
         f"[stream]\nport = {port}\nmax_viewers = 100\nbacklog_messages = 64\n"
     )
-    pings: list[float] = []
+    order: list[str] = []  # what the daemon sent during the hold, in order
     statuses: list[str] = []
     with daemon_under_systemd(tmp_path, config) as (process, server):
         deadline = time.monotonic() + 60
@@ -228,20 +229,24 @@ def _hundred_stalled_viewers(tmp_path: Path, hold_s: float) -> None:
                 message = server.recv(4096).decode()
             except TimeoutError:
                 continue
-            if message == "WATCHDOG=1":
-                pings.append(time.monotonic() - start)
-            else:
+            order.append(message)
+            if message != "WATCHDOG=1":
                 statuses.append(message)
         process.send_signal(signal.SIGTERM)
         returncode = process.wait(timeout=30)
         for viewer in viewers:
             viewer.close()
     assert returncode == 0
-    # 0.5 s period: a withheld ping shows as a gap of more than two periods.
-    gaps = [b - a for a, b in zip([0.0, *pings], pings, strict=False)]
-    assert len(pings) >= hold_s / 0.5 * 0.8, pings
-    assert max(gaps) < 1.5, gaps
+    # The supervisor sends STATUS every second and WATCHDOG every half second unless a bus
+    # worker is stuck: a ping between every two status lines means none was withheld. How
+    # long the loop was away is the daemon's own measurement, in the last status line.
+    status_lines = [i for i, m in enumerate(order) if m.startswith("STATUS=")]
+    assert len(status_lines) >= 3, order
+    for a, b in itertools.pairwise(status_lines):
+        assert "WATCHDOG=1" in order[a:b], order[a : b + 1]
     assert any("viewers 100" in s for s in statuses), statuses[-2:]
+    lag_ms = int(statuses[-1].rsplit("loop lag max ", 1)[1].split(" ms")[0])
+    assert lag_ms < 1000, statuses[-1]
 
 
 def _small_run_config(tmp_path: Path, extra: str = "") -> Path:
