@@ -30,13 +30,13 @@ from robot.config import Config, ConfigError, load_config
 from robot.wiring import head_geometry, range_filter
 from services.export import write_session
 from services.geo import GeoAnchor
-from services.geometry import world_point
 from services.mapping.files import write_map
 from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
 from services.messages import FailureKind, StepFailure, SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.points import COLOUR_RANGE_M
 from services.recording import NotARecording, read_recording
+from services.sweep import step_point
 
 log = logging.getLogger("robotd.replay")
 
@@ -173,41 +173,22 @@ def _point(m: dict[str, Any], history: PoseHistory, range_filter: Any, head: Any
     pan, tilt = float(m["pan_deg"]), float(m["tilt_deg"])
     good = [float(s) for s in m["samples_m"]]
     first_ns, last_ns = int(m["first_ns"]), int(m["last_ns"])
+    failure = None
     if m.get("failed") or not good:
         kind = FailureKind.LIDAR_SILENT if m.get("lidar_silent") else FailureKind.NOTHING_SEEN
-        return SweepPoint.failed_step(
-            StepFailure(kind, str(m.get("failed") or "no sample")),
-            stamp_ns=mid_ns,
-            station=station,
-            step=step,
-            pan_deg=pan,
-            tilt_deg=tilt,
-            pose_x_m=pose.x_m,
-            pose_y_m=pose.y_m,
-            pose_yaw_rad=pose.yaw_rad,
-            first_sample_ns=first_ns,
-            last_sample_ns=last_ns,
-            attempt=attempt,
-        )
-    distance = range_filter.estimate(good)
-    world = world_point(distance, pan, tilt, head, pose.x_m, pose.y_m, pose.yaw_rad)
-    return SweepPoint(
-        stamp_ns=mid_ns,
+        failure = StepFailure(kind, str(m.get("failed") or "no sample"))
+    return step_point(
         station=station,
         step=step,
+        attempt=attempt,
         pan_deg=pan,
         tilt_deg=tilt,
-        samples_m=tuple(good),
-        range_m=distance,
-        x_m=float(world[0]),
-        y_m=float(world[1]),
-        z_m=float(world[2]),
-        pose_x_m=pose.x_m,
-        pose_y_m=pose.y_m,
-        pose_yaw_rad=pose.yaw_rad,
-        first_sample_ns=first_ns,
-        last_sample_ns=last_ns,
-        attempt=attempt,
+        times_ns=(first_ns, mid_ns, last_ns),
+        pose=pose,
+        head=head,
+        samples_m=tuple(good) if failure is None else (),
+        range_m=range_filter.estimate(good) if failure is None else None,
+        failure=failure,
     )
 
 

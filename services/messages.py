@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -36,8 +35,8 @@ class SweepPoint:
 
     ``range_m`` is the filtered range (None when the step failed: ``failure`` says why);
     ``x_m, y_m, z_m`` the point in the local world frame (x east, y north, z up);
-    ``pose_*`` the robot's pose at the middle of the step's samples. Built by keyword, or by
-    :meth:`failed_step` for a step without a range.
+    ``pose_*`` the robot's pose at the middle of the step's samples. Built by keyword
+    (:func:`services.sweep.step_point` builds the sweep's and replay's).
     """
 
     stamp_ns: int
@@ -58,44 +57,6 @@ class SweepPoint:
     failure: StepFailure | None = None
     #: Which measurement of this step it is (a motion rewind measures a step again).
     attempt: int = 1
-
-    @classmethod
-    def failed_step(
-        cls,
-        failure: StepFailure,
-        *,
-        stamp_ns: int,
-        station: int,
-        step: int,
-        pan_deg: float,
-        tilt_deg: float,
-        pose_x_m: float,
-        pose_y_m: float,
-        pose_yaw_rad: float,
-        first_sample_ns: int,
-        last_sample_ns: int,
-        attempt: int,
-    ) -> SweepPoint:
-        """A step that gave no range: no samples, no point (NaN), the failure kept."""
-        return cls(
-            stamp_ns=stamp_ns,
-            station=station,
-            step=step,
-            pan_deg=pan_deg,
-            tilt_deg=tilt_deg,
-            samples_m=(),
-            range_m=None,
-            x_m=math.nan,
-            y_m=math.nan,
-            z_m=math.nan,
-            pose_x_m=pose_x_m,
-            pose_y_m=pose_y_m,
-            pose_yaw_rad=pose_yaw_rad,
-            first_sample_ns=first_sample_ns,
-            last_sample_ns=last_sample_ns,
-            failure=failure,
-            attempt=attempt,
-        )
 
     @property
     def ok(self) -> bool:

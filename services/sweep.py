@@ -39,6 +39,7 @@ from services.geometry import HeadGeometry, world_point
 from services.messages import FailureKind, StepFailure, SweepPoint
 from services.motion import GateState
 from services.motion_gate import MotionGateService
+from services.odometry import Pose
 from services.pose import PoseService
 from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
@@ -261,6 +262,8 @@ class SweepService:
             "mid_ns": mid_ns,
             "pose": [pose.x_m, pose.y_m, pose.yaw_rad],
         }
+        failure: StepFailure | None = None
+        distance: float | None = None
         if not good:
             reasons = sorted({r.reason for r in readings}) or [problem or "no reading"]
             # Silent: the LIDAR raised, or a transfer's retries ran out. Anything else (the
@@ -275,41 +278,21 @@ class SweepService:
                 mid_ns,
                 {**step_record, "failed": failure.text, "lidar_silent": silent, "range_m": None},
             )
-            failed = SweepPoint.failed_step(
-                failure,
-                stamp_ns=mid_ns,
-                station=station,
-                step=index,
-                pan_deg=pan,
-                tilt_deg=tilt,
-                pose_x_m=pose.x_m,
-                pose_y_m=pose.y_m,
-                pose_yaw_rad=pose.yaw_rad,
-                first_sample_ns=int(first_s * 1e9),
-                last_sample_ns=int(last_s * 1e9),
-                attempt=attempt,
-            )
-            return failed, last_s
-        distance = self.filter.estimate(good)
-        rec.record("/sweep/step", mid_ns, {**step_record, "failed": "", "range_m": distance})
-        world = world_point(distance, pan, tilt, self.head, pose.x_m, pose.y_m, pose.yaw_rad)
-        point = SweepPoint(
-            stamp_ns=mid_ns,
+        else:
+            distance = self.filter.estimate(good)
+            rec.record("/sweep/step", mid_ns, {**step_record, "failed": "", "range_m": distance})
+        point = step_point(
             station=station,
             step=index,
+            attempt=attempt,
             pan_deg=pan,
             tilt_deg=tilt,
+            times_ns=(int(first_s * 1e9), mid_ns, int(last_s * 1e9)),
+            pose=pose,
+            head=self.head,
             samples_m=tuple(good),
             range_m=distance,
-            x_m=float(world[0]),
-            y_m=float(world[1]),
-            z_m=float(world[2]),
-            pose_x_m=pose.x_m,
-            pose_y_m=pose.y_m,
-            pose_yaw_rad=pose.yaw_rad,
-            first_sample_ns=int(first_s * 1e9),
-            last_sample_ns=int(last_s * 1e9),
-            attempt=attempt,
+            failure=failure,
         )
         return point, last_s
 
@@ -335,6 +318,54 @@ class SweepService:
         self.stats.lidar_outages.append((start, self._now()))
         self.stats.health = "ok"
         log.warning("lidar back after %.1f s: resuming", self._now() - start)
+
+
+def step_point(
+    *,
+    station: int,
+    step: int,
+    attempt: int,
+    pan_deg: float,
+    tilt_deg: float,
+    times_ns: tuple[int, int, int],
+    pose: Pose,
+    head: HeadGeometry,
+    samples_m: tuple[float, ...],
+    range_m: float | None,
+    failure: StepFailure | None = None,
+) -> SweepPoint:
+    """A step as the sweep hands it on (and replay rebuilds it): its point in the world
+    frame from the filtered range, the head's geometry and the robot's pose at the middle of
+    the samples; or, without a range, the failed step. ``times_ns``: first sample, middle,
+    last sample."""
+    first_ns, mid_ns, last_ns = times_ns
+    if range_m is None:
+        x = y = z = math.nan
+        failure = failure or StepFailure(FailureKind.NOTHING_SEEN, "no sample")
+    else:
+        x, y, z = (float(v) for v in world_point(
+            range_m, pan_deg, tilt_deg, head, pose.x_m, pose.y_m, pose.yaw_rad
+        ))  # fmt: skip
+        failure = None
+    return SweepPoint(
+        stamp_ns=mid_ns,
+        station=station,
+        step=step,
+        pan_deg=pan_deg,
+        tilt_deg=tilt_deg,
+        samples_m=samples_m,
+        range_m=range_m,
+        x_m=x,
+        y_m=y,
+        z_m=z,
+        pose_x_m=pose.x_m,
+        pose_y_m=pose.y_m,
+        pose_yaw_rad=pose.yaw_rad,
+        first_sample_ns=first_ns,
+        last_sample_ns=last_ns,
+        failure=failure,
+        attempt=attempt,
+    )
 
 
 def _sample(

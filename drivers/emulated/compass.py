@@ -45,8 +45,13 @@ class _CompassEmulator(I2CDevice):
         noise_ut: float = 0.0,
         present: bool = True,
         seed: int = 0,
+        timing: Timing = SYSTEM,
     ) -> None:
         super().__init__()
+        #: The chip's own clock: when its samples are made (the QMC's, see below).
+        self._clock = timing.monotonic
+        self._mode_since_s = 0.0
+        self._made = 0
         self.field_at = field_at
         self.noise_ut = noise_ut
         self.present = present
@@ -111,20 +116,6 @@ class QMC5883LEmulator(_CompassEmulator):
 
     #: Control 1's ODR bits (3-2) to samples per second.
     RATES_HZ: ClassVar[dict[int, float]] = {0: 10.0, 1: 50.0, 2: 100.0, 3: 200.0}
-
-    def __init__(
-        self,
-        field_at: Callable[[], Field],
-        *,
-        noise_ut: float = 0.0,
-        present: bool = True,
-        seed: int = 0,
-        timing: Timing = SYSTEM,
-    ) -> None:
-        self._clock = timing.monotonic
-        self._mode_since_s = 0.0
-        self._made = 0
-        super().__init__(field_at, noise_ut=noise_ut, present=present, seed=seed)
 
     def power_on(self) -> None:
         self.registers[QMC_CHIP_ID] = 0xFF
