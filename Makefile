@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.robotd-installed
+# Foxglove's own TypeScript libraries, which tests/test_interop.py runs against robotd.
+NODE_STAMP := tests/node/node_modules/.robotd-installed
 
 .PHONY: run test soak lint check bench install clean
 
@@ -20,7 +22,12 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/robotd sim --no-stream
 
-test: $(STAMP) lint
+$(NODE_STAMP): tests/node/package-lock.json
+	@if command -v npm >/dev/null 2>&1; then \
+		npm ci --prefix tests/node --no-audit --no-fund --loglevel=error && touch $@; \
+	else echo "npm not found: tests/test_interop.py will skip (it fails under CI)"; fi
+
+test: $(STAMP) $(NODE_STAMP) lint
 	$(BIN)/python -m pytest
 
 # The full-length runs behind the short forms in `make test` (Toda's hour in the room, 100
@@ -49,4 +56,4 @@ install:
 	PYTHON=$(PYTHON) sh systemd/install.sh
 
 clean:
-	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info
+	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info tests/node/node_modules

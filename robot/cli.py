@@ -163,6 +163,12 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("source", help="an .mcap recording or a session directory")
     export.add_argument("--out", metavar="DIR", help=_OUT_HELP)
 
+    recover = commands.add_parser(
+        "recover", help="rewrite a torn recording (power cut, SIGKILL) into an indexed one"
+    )
+    recover.add_argument("recording", help="an .mcap file")
+    recover.add_argument("--out", metavar="FILE", help="write here (default: replace it)")
+
     config = commands.add_parser("config", help="show or validate configuration")
     config_commands = config.add_subparsers(
         dest="config_command", required=True, metavar="ACTION", parser_class=_Parser
@@ -271,6 +277,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.command in ("replay", "export"):
         return _replay(args)
+    if args.command == "recover":
+        return _recover(args)
     if args.command == "config":
         if args.config_command == "show":
             print(to_toml(_load(args)), end="")
@@ -341,6 +349,21 @@ def _dispatch(args: argparse.Namespace) -> int:
     finally:
         robot.close()
     raise AssertionError(f"unhandled command {args.command}")  # pragma: no cover
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from services.recording import NotARecording, recover
+
+    source = Path(args.recording)
+    target = Path(args.out) if args.out else source
+    try:
+        done = recover(source, target)
+    except (NotARecording, OSError) as exc:
+        print(f"robotd: recover: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    state = f"torn, read up to: {done.error}" if done.truncated else "whole"
+    print(f"{target}: {done.messages} messages, indexed ({source.name} was {state})")
+    return EXIT_OK
 
 
 def _replay(args: argparse.Namespace) -> int:

@@ -18,6 +18,7 @@ import contextlib
 import logging
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,7 @@ from services.points import PointStore
 from services.pose import PoseService
 from services.recording import NullRecorder, Recorder, RecordingSettings
 from services.sweep import SweepService
+from services.timebase import TimeBase
 from services.workers import DeviceWorker, LoopWatch
 
 log = logging.getLogger("robotd.daemon")
@@ -61,11 +63,16 @@ class Daemon:
         *,
         inline: bool = False,
         stream: bool | None = None,
+        epoch_ns: Callable[[], int] | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
         self.out_dir = out_dir
         self.stream_enabled = config.stream.enabled if stream is None else stream
+        #: What a user sees is stamped in epoch time (``epoch_ns``: the wall clock, None:
+        #: the system's); set up on the loop's clock when :meth:`run` starts.
+        self._epoch_ns = epoch_ns
+        self.time = TimeBase(time.monotonic_ns, epoch_ns)
         # One worker per bus: a wedged bus blocks its own worker, nothing else.
         self.i2c = DeviceWorker("i2c", inline=inline)
         gpio = DeviceWorker("ultrasonic", inline=inline, timeout_s=2.0)
@@ -147,6 +154,7 @@ class Daemon:
             ),
             config_toml=to_toml(self.config),
             clock_ns=lambda: int(loop.time() * 1e9),
+            epoch_ns=self.time.now_ns,
             opener=self.robot.file_opener,
         )
         services: list[Any] = [self.pose, self.gps, self.gate, self.points, self.maps]
@@ -170,6 +178,7 @@ class Daemon:
                     stalled_after_s=s.stalled_viewer_s,
                 ),
                 backlog_messages=s.backlog_messages,
+                timebase=self.time,
             )
         except OSError as exc:
             raise StartError(
@@ -248,6 +257,7 @@ class Daemon:
             if period is not None and self.making_progress(period):
                 notifier.watchdog()
             if loop.time() >= next_status:
+                self.time.sync()  # follow the wall clock if it was corrected
                 notifier.status(self.status_line())
                 next_status = loop.time() + 1.0
             await asyncio.sleep(min(period or 1.0, 1.0))
@@ -300,6 +310,7 @@ class Daemon:
                 loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
         start_sim = loop.time()
+        self.time = TimeBase(lambda: int(loop.time() * 1e9), self._epoch_ns)
         if self.stream_enabled:
             self._open_stream()  # first: a port taken fails here, before anything is open
         self._start_recording(loop)

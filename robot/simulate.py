@@ -28,12 +28,14 @@ from robot.hardware import build_robot
 from robot.mission import MissionResult
 from robot.progress import Progress
 from robot.sim.clock import VirtualTimeLoop, VirtualTiming
-from robot.sim.robot import SimRobot
+from robot.sim.robot import SIM_EPOCH, SimRobot
 from robot.sim.scenarios import Scenario, scenario
 from services.export import atomic_write, default_out_dir
 from services.mapping.files import wall_agreement
 
 log = logging.getLogger("robotd.sim")
+
+SIM_EPOCH_NS = int(SIM_EPOCH.timestamp()) * 1_000_000_000
 
 
 def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, seed: int) -> Config:
@@ -95,7 +97,10 @@ def run_sim(
     wall_start = time.monotonic()
     sim = SimRobot(config, chosen, timing=timing, threaded=realtime)
     robot = build_robot(config, emulator=sim, timing=timing, inline=not realtime)
-    daemon = Daemon(config, robot, out, inline=not realtime)
+    # Virtual time starts at a fixed epoch, so a run's recording is the same every time;
+    # a real-time run is on the system clock like the robot.
+    epoch = None if realtime else lambda: SIM_EPOCH_NS + int(loop.time() * 1e9)
+    daemon = Daemon(config, robot, out, inline=not realtime, epoch_ns=epoch)
     progress = Progress(daemon, len(config.sweep.stations))
     if on_daemon is not None:
         on_daemon(daemon)  # tests reach the running daemon (its stream port, its services)

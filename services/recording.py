@@ -6,7 +6,12 @@ together pass ``keep_mb``. Each message is JSON with a declared JSON schema (MCA
 ``jsonschema`` encoding), so Foxglove and Lichtblick open the files and so does
 :func:`read_recording` (the ``mcap`` package).
 
-Topics (``stamp_ns`` is the daemon's monotonic clock; ``seq`` orders everything):
+Times: each message's ``log_time`` and ``publish_time`` are Unix epoch nanoseconds (UTC),
+never decreasing within a file, which is what a viewer's timeline shows; ``stamp_ns`` inside
+it is the daemon's monotonic clock at the reading, which replay runs on; ``seq`` orders
+everything.
+
+Topics:
 
 * ``/robotd/config``: the configuration as TOML, first in every file;
 * ``/raw/lidar``: every LIDAR-Lite sample: station, step, attempt, distance (None on a
@@ -22,9 +27,11 @@ Topics (``stamp_ns`` is the daemon's monotonic clock; ``seq`` orders everything)
   ``/sweep/emit``: which attempt of a step became final; ``/mission/station``: station poses;
   ``/gps/anchor``: the anchor of the local frame.
 
-Crash safety: the writer does not chunk (a chunk lives in memory until it closes); every
-record goes straight to the file, which is flushed and fsynced at least every ``flush_s``,
-so after a power cut the file reads back, by :func:`read_recording`, up to the last flush.
+Crash safety and indexing: the file is chunked (zstd) with a message index per chunk and,
+when closed cleanly, a summary, so viewers seek in it. A chunk is closed, flushed and
+fsynced at least every ``flush_s``: after a power cut the file reads back, by
+:func:`read_recording` or any streaming MCAP reader, up to its last closed chunk (at most
+``flush_s`` lost), and :func:`recover` rewrites it into an indexed file.
 A full disk (or any write error) stops recording with an error-level log; the daemon keeps
 sweeping and streaming and reports itself degraded.
 
@@ -99,6 +106,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+#: A chunk is closed at every flush (once a second); this bounds one in a busy second.
+CHUNK_BYTES = 4 * 1024 * 1024
+
+
 @dataclass(frozen=True)
 class RecordingSettings:
     directory: Path
@@ -121,11 +132,15 @@ class Recorder:
         *,
         config_toml: str = "",
         clock_ns: Any = time.monotonic_ns,
+        epoch_ns: Any = time.time_ns,
         opener: Any = None,
     ) -> None:
         self.settings = settings
         self.config_toml = config_toml
         self.clock_ns = clock_ns
+        #: Unix epoch ns for each message's log and publish time (never decreasing).
+        self.epoch_ns = epoch_ns
+        self._last_log_ns = 0
         self._opener = opener or (lambda path: open(path, "xb"))  # noqa: SIM115
         self.error = ""
         self.messages = 0
@@ -151,6 +166,11 @@ class Recorder:
         self._syncer.start()
         self._open()
 
+    def _now_s(self) -> float:
+        """The recording's clock (the daemon's: simulated time in the simulator, so a
+        simulated run's chunks fall the same way every time)."""
+        return float(self.clock_ns()) / 1e9
+
     @property
     def path(self) -> Path | None:
         return self.files[-1] if self.files else None
@@ -168,7 +188,9 @@ class Recorder:
             name = dt.datetime.now(dt.UTC).strftime("robotd-%Y%m%d-%H%M%S-%f.mcap")
             path = directory / name
             self._file = self._opener(path)
-            writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)
+            # Chunked, zstd, a chunk closed at every flush (<= flush_s): indexed for viewers
+            # that seek, and after a power cut readable up to the last closed chunk.
+            writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
             writer.start(profile="", library="robotd")
             self._writer = writer
             self._channels = {}
@@ -182,7 +204,7 @@ class Recorder:
                     topic=topic, message_encoding="json", schema_id=schema_id
                 )
             self.files.append(path)
-            self._opened_s = time.monotonic()
+            self._opened_s = self._now_s()
             self._write("/robotd/config", self.clock_ns(), {"toml": self.config_toml})
             self._flush()
             log.info("recording to %s", path)
@@ -195,7 +217,7 @@ class Recorder:
             return
         s = self.settings
         size_mb = self._file.tell() / 1e6
-        age_min = (time.monotonic() - self._opened_s) / 60.0
+        age_min = (self._now_s() - self._opened_s) / 60.0
         if size_mb >= s.max_file_mb or age_min >= s.max_file_minutes:
             self._close_file()
             self._open()
@@ -227,8 +249,7 @@ class Recorder:
             return
         try:
             self._write(topic, stamp_ns, payload)
-            now = time.monotonic()
-            if now - self._last_flush_s >= self.settings.flush_s:
+            if self._now_s() - self._last_flush_s >= self.settings.flush_s:
                 self._flush()
                 self._rotate_if_due()
         except OSError as exc:
@@ -258,12 +279,14 @@ class Recorder:
     def _write(self, topic: str, stamp_ns: int, payload: dict[str, Any]) -> None:
         assert self._writer is not None
         self._seq += 1
+        # stamp_ns: the reading's monotonic time, what replay runs on; log_time: when it was
+        # recorded, in epoch time, what a viewer's timeline shows.
         body = {"seq": self._seq, "stamp_ns": stamp_ns, **payload}
-        stamp = max(0, int(stamp_ns))
+        log_ns = self._last_log_ns = max(self._last_log_ns, int(self.epoch_ns()))
         self._writer.add_message(
             channel_id=self._channels[topic],
-            log_time=stamp,
-            publish_time=stamp,
+            log_time=log_ns,
+            publish_time=log_ns,
             sequence=self._seq & 0xFFFFFFFF,
             data=json.dumps(body, separators=(",", ":")).encode(),
         )
@@ -274,9 +297,12 @@ class Recorder:
         """Hand the buffered bytes to the kernel here; the syncer thread fsyncs them."""
         if self._file is None:
             return
+        if self._writer is not None:
+            # Closes the chunk: its messages and their index are in the file from here on.
+            self._writer.flush()  # type: ignore[no-untyped-call]
         self._file.flush()
         self._sync_wanted.set()
-        self._last_flush_s = time.monotonic()
+        self._last_flush_s = self._now_s()
 
     def _sync_loop(self) -> None:
         while True:
@@ -421,3 +447,57 @@ def read_recording(path: Path) -> Readback:
             truncated = True
             error = f"{type(exc).__name__}: {exc}"
     return Readback(messages, truncated, error, corrupt)
+
+
+@dataclass(frozen=True)
+class Recovered:
+    """What :func:`recover` wrote: the messages kept, and why the source ended early."""
+
+    messages: int
+    truncated: bool
+    error: str = ""
+
+
+def recover(source: Path, target: Path) -> Recovered:
+    """Rewrite a recording (torn by a power cut, or whole) into an indexed, chunked file
+    with a summary, as ``mcap recover`` does: every message up to the first record that
+    cannot be read, with its channel, schema, times and sequence. ``target`` may be
+    ``source``: it is replaced atomically once the new file is complete and fsynced."""
+    if not source.is_file():
+        raise NotARecording(f"{source}: not a regular file")
+    temporary = target.with_name(f".{target.name}.recovering")
+    count, truncated, error = 0, False, ""
+    with source.open("rb") as stream, temporary.open("wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
+        writer.start(profile="", library="robotd recover")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        reader = NonSeekingReader(stream, validate_crcs=True)
+        try:
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.id not in channels:
+                    schema_id = 0
+                    if schema is not None:
+                        if schema.id not in schemas:
+                            schemas[schema.id] = writer.register_schema(
+                                schema.name, schema.encoding, schema.data
+                            )
+                        schema_id = schemas[schema.id]
+                    channels[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, schema_id, channel.metadata
+                    )
+                writer.add_message(
+                    channels[channel.id],
+                    message.log_time,
+                    message.data,
+                    message.publish_time,
+                    message.sequence,
+                )
+                count += 1
+        except Exception as exc:  # the mcap reader raises struct.error, McapError, EOFError...
+            truncated, error = True, f"{type(exc).__name__}: {exc}"
+        writer.finish()  # type: ignore[no-untyped-call]
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(temporary, target)
+    return Recovered(count, truncated, error)

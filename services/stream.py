@@ -36,6 +36,7 @@ import logging
 import math
 import struct
 import threading
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -76,6 +77,7 @@ from drivers.gps import GpsFix
 from services.messages import SweepPoint
 from services.odometry import Pose as RobotPose
 from services.stream_gate import StreamGate, ViewerLimits
+from services.timebase import TimeBase
 
 log = logging.getLogger("robotd.stream")
 
@@ -164,6 +166,7 @@ class LiveStream:
         name: str = "robotd",
         limits: ViewerLimits | None = None,
         backlog_messages: int = 256,
+        timebase: TimeBase | None = None,
     ) -> None:
         if host not in LOOPBACK:
             if not allow_remote:
@@ -175,6 +178,8 @@ class LiveStream:
                 host,
                 port,
             )
+        #: Every message is stamped in Unix epoch time; the publish calls take monotonic ns.
+        self.time = timebase or TimeBase(time.monotonic_ns)
         self.context = foxglove.Context()
         self.viewers = _Viewers()
         # The SDK listens on loopback only, on a port of its own; viewers come through the gate.
@@ -210,10 +215,12 @@ class LiveStream:
     def publish_points(self, points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> None:
         if not points:
             return
-        self.points.log(point_cloud(points, colours, stamp_ns), log_time=stamp_ns)
+        epoch = self.time.epoch_ns(stamp_ns)
+        self.points.log(point_cloud(points, colours, epoch), log_time=epoch)
 
     def publish_pose(self, pose: RobotPose) -> None:
-        stamp = _stamp(pose.stamp_ns)
+        epoch = self.time.epoch_ns(pose.stamp_ns)
+        stamp = _stamp(epoch)
         orientation = _yaw_quaternion(pose.yaw_rad)
         position = Vector3(x=pose.x_m, y=pose.y_m, z=0.0)
         self.pose.log(
@@ -222,7 +229,7 @@ class LiveStream:
                 frame_id="world",
                 pose=Pose(position=position, orientation=orientation),
             ),
-            log_time=pose.stamp_ns,
+            log_time=epoch,
         )
         transform = FrameTransform(
             timestamp=stamp,
@@ -231,7 +238,7 @@ class LiveStream:
             translation=position,
             rotation=orientation,
         )
-        self.tf.log(FrameTransforms(transforms=[transform]), log_time=pose.stamp_ns)
+        self.tf.log(FrameTransforms(transforms=[transform]), log_time=epoch)
 
     def publish_map(
         self,
@@ -245,6 +252,7 @@ class LiveStream:
         scan-matched pose on ``/robotd/map_pose``."""
         cells = np.ascontiguousarray(occupancy, dtype=np.uint8)
         cols = cells.shape[1]
+        stamp_ns = self.time.epoch_ns(stamp_ns)
         stamp = _stamp(stamp_ns)
         self.map.log(
             Grid(
@@ -270,6 +278,7 @@ class LiveStream:
         )
 
     def publish_fix(self, fix: GpsFix, stamp_ns: int) -> None:
+        stamp_ns = self.time.epoch_ns(stamp_ns)
         self.gps.log(
             LocationFix(
                 timestamp=_stamp(stamp_ns),
@@ -288,6 +297,7 @@ class LiveStream:
         for x, y, w, h in boxes:
             cv2.rectangle(frame, (x, y), (x + w, y + h), (0, 0, 255), 2)
         ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
+        stamp_ns = self.time.epoch_ns(stamp_ns)
         if ok:
             self.camera.log(
                 CompressedImage(
@@ -300,14 +310,16 @@ class LiveStream:
             )
 
     def publish_status(self, status: dict[str, Any], stamp_ns: int) -> None:
-        self.status.log(status, log_time=stamp_ns)
+        self.status.log(status, log_time=self.time.epoch_ns(stamp_ns))
 
     def publish_logs(self) -> None:
         """Send the queued log lines (call from the event loop)."""
         pending = self.handler.pending
         while pending:
             record = pending.popleft()  # the loop is the only consumer: never empty here
-            ns = int(record.created * 1e9)
+            # When it is sent (at most 0.1 s after the line): the simulator's log lines
+            # then sit on its fixed epoch with everything else.
+            ns = self.time.now_ns()
             self.logs.log(
                 Log(
                     timestamp=_stamp(ns),

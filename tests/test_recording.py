@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import re
 import signal
 import socket
@@ -12,8 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.reader import SeekingReader
 
 from drivers.emulated.disk import enospc_opener
+from robot.cli import main
 from robot.config import load_config
 from robot.replay import ReplayError, export, replay
 from robot.simulate import run_sim
@@ -86,8 +89,21 @@ def test_a_full_disk_stops_recording_and_keeps_what_was_written(
         config_toml="[robot]\n",
         opener=enospc_opener(20_000),
     )
+    noise = random.Random(0)  # incompressible: the chunks are zstd
     for i in range(2000):
-        rec.record("/raw/lidar", i, {"station": 1, "step": i, "attempt": 1, "distance_m": 2.0})
+        rec.record(
+            "/raw/lidar",
+            i,
+            {
+                "station": 1,
+                "step": i,
+                "attempt": 1,
+                "distance_m": 2.0,
+                "n": noise.randbytes(32).hex(),
+            },
+        )
+        if i % 100 == 99:
+            rec.flush()  # as the daemon's flush every flush_s closes a chunk
     assert not rec.healthy
     assert "disk full" in rec.error and "errno 28" in rec.error
     assert rec.dropped > 0
@@ -100,9 +116,9 @@ def test_a_full_disk_stops_recording_and_keeps_what_was_written(
 
 def test_recordings_rotate_by_size_and_the_oldest_are_deleted(tmp_path: Path) -> None:
     rec = _recorder(tmp_path, flush_s=0.05, max_file_mb=0.02, keep_mb=0.05)
-    payload = {"data": "x" * 500}
+    noise = random.Random(0)  # incompressible: the chunks are zstd
     for i in range(400):
-        rec.record("/raw/nmea", i, payload)
+        rec.record("/raw/nmea", i, {"data": noise.randbytes(250).hex()})
         if i % 20 == 0:
             time.sleep(0.06)
     rec.close()
@@ -187,6 +203,24 @@ def test_sigkill_mid_sweep_leaves_a_readable_recording_up_to_the_last_flush(
     replayed = replay(files[0], tmp_path / "replayed")
     assert replayed["steps"] == emitted > 0
     assert replayed["points"] > 0
+    # `robotd recover` makes the torn file an indexed one: a seeking reader (the summary,
+    # the chunk and message indexes) reads every message, and replay gives the same cloud.
+    recovered = tmp_path / "recovered.mcap"
+    assert main(["recover", str(files[0]), "--out", str(recovered)]) == 0
+    with recovered.open("rb") as stream:
+        reader = SeekingReader(stream)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        assert summary.statistics is not None
+        assert summary.statistics.message_count == len(back.messages)
+        indexed = [m for _, _, m in reader.iter_messages()]
+    assert len(indexed) == len(back.messages)
+    again = replay(recovered, tmp_path / "replayed-recovered")
+    assert again["steps"] == replayed["steps"]
+    for name in ("cloud.ply", "map.pgm"):
+        assert (tmp_path / "replayed-recovered" / name).read_bytes() == (
+            tmp_path / "replayed" / name
+        ).read_bytes()
 
 
 def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> None:
@@ -234,7 +268,8 @@ def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> 
     back = read_recording(files[0])  # readable up to the failure
     seqs = [m.message["seq"] for m in back.messages]
     assert seqs == list(range(1, len(seqs) + 1))
-    assert len(seqs) > 100 and back.messages[0].topic == "/robotd/config"
+    # Up to the last chunk written whole (a chunk is at most a second).
+    assert len(seqs) > 50 and back.messages[0].topic == "/robotd/config"
 
 
 def _listening_inodes() -> dict[int, tuple[str, int]]:

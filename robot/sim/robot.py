@@ -235,8 +235,8 @@ class SimRobot:
             )
             self.urg = UrgEmulator(self._urg_scan)
             self.urg_port = self.urg.port_name
-        #: Opens the recording's files: this one fills up after 64 kB (``recording.disk_full``).
-        self.file_opener = enospc_opener(64 * 1024) if "recording.disk_full" in faults else None
+        #: Opens the recording's files: this one fills up after 32 kB (``recording.disk_full``).
+        self.file_opener = enospc_opener(32 * 1024) if "recording.disk_full" in faults else None
         self._gps_mode = (
             "silent" if "gps.silent" in faults else "garbage" if "gps.garbage" in faults else "ok"
         )

@@ -89,7 +89,9 @@ class LiveMapping:
         )
         if self.stream is not None:
             cells = await self.worker.call(occupancy_percent, grid)
-            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, stamp_ns)
+            # Stamped when sent: the map as it stands now (the station's time is in the log).
+            now_ns = int(asyncio.get_running_loop().time() * 1e9)
+            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, now_ns)
 
     async def follow_urg(
         self,

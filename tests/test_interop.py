@@ -1,0 +1,110 @@
+"""robotd read by tools nobody on this project wrote: Foxglove's own TypeScript libraries.
+
+``@foxglove/ws-protocol``'s ``FoxgloveClient`` subscribes to every channel of a running
+robotd and decodes each message with the schema its channel advertises;
+``@mcap/core``'s ``McapIndexedReader`` reads a recording by its indexes, as Foxglove does to
+seek. Both run under node (``tests/node/``, installed by ``make test`` with ``npm ci``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from robot.config import load_config
+from robot.simulate import SIM_EPOCH_NS, run_sim
+from services.recording import read_recording
+from tests.helpers import ROOT, robotd, run_config
+
+NODE_DIR = ROOT / "tests" / "node"
+
+
+def _node(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    node = shutil.which("node")
+    if node is None or not (NODE_DIR / "node_modules").is_dir():
+        reason = "node or tests/node/node_modules missing (make test runs npm ci)"
+        if os.environ.get("CI"):
+            pytest.fail(reason)
+        pytest.skip(reason)
+    done = subprocess.run(
+        [node, script, *args],
+        cwd=NODE_DIR,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result: dict[str, Any] = json.loads(done.stdout)
+    return result
+
+
+def test_mcap_indexed_reader_reads_every_message_of_a_recording_by_index(
+    tmp_path: Path,
+) -> None:
+    run_sim(load_config(None), "room", out_dir=tmp_path, short=True, stream=False)
+    (recording,) = sorted((tmp_path / "state" / "recordings").glob("*.mcap"))
+    ours = read_recording(recording)
+    theirs = _node("mcap_indexed.mjs", str(recording))
+    assert theirs["messages"] == len(ours.messages) > 10_000
+    assert theirs["topics"] == dict(Counter(m.topic for m in ours.messages))
+    # A chunk a (simulated) second, each with its message index; time never goes back.
+    assert theirs["chunks"] > 100
+    assert theirs["logTimeDecreases"] == 0
+    # Epoch time: the simulator's clock starts at its fixed epoch (runs stay bit-identical).
+    assert int(theirs["firstLogTimeNs"]) == SIM_EPOCH_NS
+
+
+def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Path) -> None:
+    config = run_config(
+        tmp_path,
+        "[sweep]\npan_from_deg = -40\npan_to_deg = 40\npan_step_deg = 5\n"
+        "tilt_from_deg = 0\ntilt_to_deg = 10\ntilt_step_deg = 5\nsamples = 3\n"
+        "[stream]\nport = 0\n",
+    )
+    process = subprocess.Popen(
+        robotd(config, "--log-format", "plain", "run", "--out", str(tmp_path / "out")),
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stderr is not None
+        port = None
+        for line in process.stderr:  # bounded by pytest-timeout if it never says
+            if "stream listening" in line:
+                port = int(line.rsplit("port=", 1)[1].split()[0])
+                break
+        assert port is not None
+        seen = _node("ws_view.mjs", str(port), "5")
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+    assert seen["errors"] == []
+    topics = seen["topics"]
+    for topic in (
+        "/robotd/points",
+        "/robotd/pose",
+        "/tf",
+        "/robotd/camera",
+        "/robotd/status",
+        "/robotd/log",
+    ):
+        assert topics[topic]["count"] > 0, (topic, topics[topic])
+    for topic, got in topics.items():
+        if not got["count"]:
+            continue  # no GPS fix indoors
+        # One time base: the message's log time and its own timestamp are Unix epoch time,
+        # within a second of this machine's clock when it arrived.
+        log_ns, received_ns = int(got["logTimeNs"]), int(got["receivedNs"])
+        assert abs(received_ns - log_ns) < 1_000_000_000, (topic, got)
+        if "timestampNs" in got:
+            assert abs(int(got["timestampNs"]) - log_ns) < 1_000_000_000, (topic, got)
