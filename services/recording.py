@@ -58,53 +58,9 @@ from typing import IO, Any, Protocol
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from services.recording_schemas import SCHEMAS as SCHEMAS
+
 log = logging.getLogger("robotd.recording")
-
-_OBJECT = {"type": "object"}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "/robotd/config": {
-        "title": "robotd.Config",
-        "type": "object",
-        "properties": {"toml": {"type": "string"}, "version": {"type": "string"}},
-    },
-    "/raw/lidar": {
-        "title": "robotd.LidarSample",
-        "type": "object",
-        "properties": {
-            "stamp_ns": {"type": "integer"},
-            "station": {"type": "integer"},
-            "step": {"type": "integer"},
-            "attempt": {"type": "integer"},
-            "distance_m": {"type": ["number", "null"]},
-            "strength": {"type": ["integer", "null"]},
-            "reason": {"type": "string"},
-        },
-    },
-    "/raw/servo": {"title": "robotd.ServoCommand", **_OBJECT},
-    "/raw/wheels": {"title": "robotd.WheelTicks", **_OBJECT},
-    "/raw/compass": {"title": "robotd.CompassRead", **_OBJECT},
-    "/raw/nmea": {"title": "robotd.NmeaChunk", **_OBJECT},
-    "/raw/urg": {"title": "robotd.UrgScan", **_OBJECT},
-    "/raw/motion": {"title": "robotd.MotionEvent", **_OBJECT},
-    "/raw/camera": {
-        "title": "foxglove.CompressedImage",
-        "type": "object",
-        "properties": {
-            "timestamp": {
-                "type": "object",
-                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-            },
-            "frame_id": {"type": "string"},
-            "data": {"type": "string", "contentEncoding": "base64"},
-            "format": {"type": "string"},
-        },
-    },
-    "/sweep/step": {"title": "robotd.SweepStep", **_OBJECT},
-    "/sweep/emit": {"title": "robotd.SweepEmit", **_OBJECT},
-    "/mission/station": {"title": "robotd.Station", **_OBJECT},
-    "/gps/anchor": {"title": "robotd.GeoAnchor", **_OBJECT},
-}
-
 
 #: A chunk is closed at every flush (once a second); this bounds one in a busy second.
 CHUNK_BYTES = 4 * 1024 * 1024
@@ -265,11 +221,13 @@ class Recorder:
         if not ok:
             return
         self._last_camera_s = now_s
+        # foxglove.CompressedImage's timestamp is what a viewer shows: epoch time.
+        epoch_ns = max(self._last_log_ns, int(self.epoch_ns()))
         self.record(
             "/raw/camera",
             stamp_ns,
             {
-                "timestamp": {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000},
+                "timestamp": {"sec": epoch_ns // 1_000_000_000, "nsec": epoch_ns % 1_000_000_000},
                 "frame_id": "camera",
                 "data": base64.b64encode(jpeg.tobytes()).decode(),
                 "format": "jpeg",

@@ -108,3 +108,40 @@ def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Pat
         assert abs(received_ns - log_ns) < 1_000_000_000, (topic, got)
         if "timestampNs" in got:
             assert abs(int(got["timestampNs"]) - log_ns) < 1_000_000_000, (topic, got)
+
+
+def test_every_recorded_message_matches_its_topics_json_schema(tmp_path: Path) -> None:
+    """The yard (a GPS anchor, steps that see only sky) with a URG on board: every message
+    checked by a JSON-schema validator against the schema its file declares for its topic."""
+    import dataclasses
+
+    from jsonschema import Draft202012Validator
+    from mcap.reader import make_reader
+
+    base = load_config(None)
+    with_urg = dataclasses.replace(base, urg=dataclasses.replace(base.urg, enabled=True))
+    run_sim(with_urg, "yard", out_dir=tmp_path / "yard", short=True, stream=False)
+    seen: Counter[str] = Counter()
+    for recording in sorted((tmp_path / "yard" / "state" / "recordings").glob("*.mcap")):
+        with recording.open("rb") as stream:
+            reader = make_reader(stream)
+            validators: dict[int, Draft202012Validator] = {}
+            for schema, channel, message in reader.iter_messages():
+                assert schema is not None and schema.encoding == "jsonschema"
+                if channel.id not in validators:
+                    declared = json.loads(schema.data)
+                    Draft202012Validator.check_schema(declared)
+                    validators[channel.id] = Draft202012Validator(declared)
+                errors = list(validators[channel.id].iter_errors(json.loads(message.data)))
+                assert not errors, (channel.topic, [e.message for e in errors[:3]])
+                seen[channel.topic] += 1
+    expected = {"/robotd/config", "/raw/lidar", "/raw/servo", "/raw/wheels", "/raw/compass",
+                "/raw/nmea", "/raw/urg", "/raw/motion", "/raw/camera", "/sweep/step",
+                "/sweep/emit", "/mission/station", "/gps/anchor"}  # fmt: skip
+    assert set(seen) == expected, set(seen) ^ expected
+
+
+def test_the_camera_topic_uses_foxgloves_own_schema_exactly() -> None:
+    from services.recording_schemas import SCHEMAS
+
+    assert _node("foxglove_schema.mjs", "CompressedImage") == SCHEMAS["/raw/camera"]
