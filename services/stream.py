@@ -154,6 +154,37 @@ class _Viewers(ServerListener):
         return len(self.subscriptions)
 
 
+_COUNT = {"type": "integer", "minimum": 0}
+#: ``/robotd/status``, once a second: what ``systemctl status`` says, as fields.
+STATUS_SCHEMA: dict[str, Any] = {
+    "title": "robotd.Status",
+    "type": "object",
+    "properties": {
+        "station": {**_COUNT, "description": "the station being swept (0 before the first)"},
+        "steps_done": _COUNT,
+        "steps_total": _COUNT,
+        "points": _COUNT,
+        "steps_failed": _COUNT,
+        "lidar": {"type": "string", "enum": ["ok", "degraded"]},
+        "motion_gate": {"type": "string", "enum": ["open", "paused", "unknown", "off"]},
+        "pauses": _COUNT,
+        "gps_fix": {"type": "boolean"},
+        "i2c_errors": _COUNT,
+        "i2c_error_percent": {"type": "number", "description": "per LIDAR sample taken"},
+        "blocked": {"type": "string", "description": "the ultrasonic that stopped the drive"},
+        "viewers": _COUNT,
+        "recording": {"type": "string", "description": "ok, off, or what stopped it"},
+        "stuck": {"type": "array", "items": {"type": "string"}, "description": "bus workers"},
+        "health": {"type": "string", "enum": ["ok", "degraded"]},
+        "worst_loop_lag_ms": {"type": "number", "minimum": 0},
+    },
+    "required": ["station", "steps_done", "steps_total", "points", "steps_failed", "lidar",
+                 "motion_gate", "pauses", "gps_fix", "i2c_errors", "i2c_error_percent",
+                 "blocked", "viewers", "recording", "stuck", "health", "worst_loop_lag_ms"],
+    "additionalProperties": False,
+}  # fmt: skip
+
+
 class LiveStream:
     """The server and its channels. ``port`` is the bound port (0 in tests picks a free one)."""
 
@@ -207,7 +238,7 @@ class LiveStream:
         self.logs = LogChannel("/robotd/log", context=ctx)
         self.map = GridChannel("/robotd/map", context=ctx)
         self.map_pose = PoseInFrameChannel("/robotd/map_pose", context=ctx)
-        self.status = foxglove.Channel("/robotd/status", context=ctx)
+        self.status = foxglove.Channel("/robotd/status", schema=STATUS_SCHEMA, context=ctx)
         self.handler = _LogQueue()
         logging.getLogger().addHandler(self.handler)
         log.info("stream listening host=%s port=%d", host, self.port)

@@ -99,6 +99,7 @@ def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Pat
         "/robotd/log",
     ):
         assert topics[topic]["count"] > 0, (topic, topics[topic])
+    assert topics["/robotd/status"]["schema"] == "robotd.Status"
     for topic, got in topics.items():
         if not got["count"]:
             continue  # no GPS fix indoors
@@ -145,3 +146,21 @@ def test_the_camera_topic_uses_foxgloves_own_schema_exactly() -> None:
     from services.recording_schemas import SCHEMAS
 
     assert _node("foxglove_schema.mjs", "CompressedImage") == SCHEMAS["/raw/camera"]
+
+
+def test_the_status_message_matches_its_advertised_schema(tmp_path: Path) -> None:
+    from jsonschema import validate
+
+    from robot.daemon import Daemon
+    from services.stream import STATUS_SCHEMA
+
+    daemons: list[Daemon] = []
+    run_sim(
+        load_config(None),
+        "room",
+        out_dir=tmp_path,
+        short=True,
+        stream=False,
+        on_daemon=daemons.append,
+    )
+    validate(daemons[0].status(), STATUS_SCHEMA)
