@@ -228,7 +228,7 @@ class Daemon:
 
     async def _publish(self) -> None:
         await publish_live(
-            self.stream, self.pose, self.gps, self.gate, self.status,
+            self.stream, self.pose, self.gps, self.gate, self.points, self.status,
             camera_hz=self.config.stream.camera_hz,
         )  # fmt: skip
 

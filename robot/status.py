@@ -9,10 +9,13 @@ from typing import Any
 
 from services.gps_service import GpsService
 from services.motion_gate import MotionGateService
+from services.points import PointStore
 from services.pose import PoseService
 
-#: How often the live stream gets the pose and the log lines, and the status, seconds.
+#: How often the live stream gets the pose and the log lines, the whole cloud (when it has
+#: grown), and the status, seconds.
 PUBLISH_S = 0.1
+CLOUD_S = 0.5
 STATUS_S = 1.0
 
 
@@ -37,16 +40,20 @@ async def publish_live(
     pose: PoseService,
     gps: GpsService,
     gate: MotionGateService,
+    points: PointStore,
     status: Callable[[], dict[str, Any]],
     *,
     camera_hz: float,
 ) -> None:
-    """Forever: the pose and queued log lines every 0.1 s, each new GPS fix, a camera frame
-    at ``camera_hz`` (with the motion boxes), the status once a second.
+    """Forever: the pose and queued log lines every 0.1 s, each new GPS fix, the mission's
+    whole cloud twice a second while it grows (a 3D panel then shows every station's sweep,
+    not only the latest batch), a camera frame at ``camera_hz`` (with the motion boxes), the
+    status once a second.
     ``stream`` is a :class:`services.stream.LiveStream`, or None (nobody to tell)."""
     loop = asyncio.get_running_loop()
-    next_camera = next_status = loop.time()
+    next_camera = next_status = next_cloud = loop.time()
     fixes_published = 0
+    cloud_published = 0
     while True:
         # Without a stream the task still wakes on the same schedule: a simulated run's
         # order of events (and so its outputs) does not depend on whether anyone watches.
@@ -64,6 +71,10 @@ async def publish_live(
                 boxes = gate.gate.last_boxes if gate.gate else ()
                 stream.publish_camera(frame.image, boxes, int(now * 1e9))
                 next_camera = now + 1.0 / camera_hz
+            if now >= next_cloud and points.cloud_version != cloud_published:
+                stream.publish_cloud(bytes(points.cloud), int(now * 1e9))
+                cloud_published = points.cloud_version
+                next_cloud = now + CLOUD_S
             if now >= next_status:
                 stream.publish_status(status(), int(now * 1e9))
                 next_status = now + STATUS_S

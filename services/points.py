@@ -10,6 +10,7 @@ batches. Once a finished mission's outputs are written the cloud can be let go
 from __future__ import annotations
 
 import logging
+import struct
 from typing import Protocol
 
 from services.export import distance_colours
@@ -23,6 +24,15 @@ COLOUR_RANGE_M = 8.0
 #: A batch goes to the viewers at this many points or this long after the last one.
 BATCH_POINTS = 20
 BATCH_NS = 10_000_000
+
+
+#: One point of the live cloud: x, y, z float32 (m), red, green, blue, alpha uint8.
+CLOUD_POINT = struct.Struct("<fffBBBB")
+
+
+def _packed(point: SweepPoint) -> bytes:
+    ((r, g, b),) = distance_colours([point.range_m], COLOUR_RANGE_M)
+    return CLOUD_POINT.pack(point.x_m, point.y_m, point.z_m, int(r), int(g), int(b), 255)
 
 
 class PointSink(Protocol):
@@ -46,6 +56,10 @@ class PointStore:
         self._index: dict[tuple[int, int], int] = {}
         self._batch: list[SweepPoint] = []
         self._last_flush_ns = 0
+        #: The measured points so far, packed as the live cloud carries them (x, y, z
+        #: float32, red, green, blue, alpha uint8), and a counter that moves when it grows.
+        self.cloud = bytearray()
+        self.cloud_version = 0
 
     async def emit(self, point: SweepPoint) -> None:
         """A final step from the sweep (async: the sweep awaits its sink)."""
@@ -60,6 +74,9 @@ class PointStore:
             replaced = self.points[self._index[key]]
             self._count(replaced, -1)
             self.points[self._index[key]] = point
+            if replaced.ok:  # rare: a measured step measured again; the cloud is rebuilt
+                self.cloud = bytearray(b"".join(_packed(p) for p in self.points if p.ok))
+                self.cloud_version += 1
         else:
             self._index[key] = len(self.points)
             self.points.append(point)
@@ -75,6 +92,8 @@ class PointStore:
             )
             return
         self._batch.append(point)
+        self.cloud += _packed(point)
+        self.cloud_version += 1
         # Batches keep the viewer's load low at high rates; at a sweep's usual pace every
         # point goes out at once.
         if len(self._batch) >= BATCH_POINTS or point.stamp_ns - self._last_flush_ns >= BATCH_NS:
@@ -101,3 +120,4 @@ class PointStore:
         self.released = True
         self.points = []
         self._index.clear()
+        self.cloud = bytearray()

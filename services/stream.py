@@ -113,6 +113,11 @@ def point_cloud(points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> Po
     data = bytearray()
     for p, (r, g, b) in zip(points, colours, strict=True):
         data += _POINT.pack(p.x_m, p.y_m, p.z_m, int(r), int(g), int(b), 255)
+    return packed_cloud(bytes(data), stamp_ns)
+
+
+def packed_cloud(data: bytes, stamp_ns: int) -> PointCloud:
+    """A foxglove.PointCloud of points packed as :data:`services.points.CLOUD_POINT`."""
     u8, f32 = PackedElementFieldNumericType.Uint8, PackedElementFieldNumericType.Float32
     fields = [
         PackedElementField(name="x", offset=0, type=f32),
@@ -129,7 +134,7 @@ def point_cloud(points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> Po
         pose=Pose(position=Vector3(x=0, y=0, z=0), orientation=Quaternion(x=0, y=0, z=0, w=1)),
         point_stride=POINT_STRIDE,
         fields=fields,
-        data=bytes(data),
+        data=data,
     )
 
 
@@ -231,6 +236,7 @@ class LiveStream:
         self.port = self.gate.port
         ctx = self.context
         self.points = PointCloudChannel("/robotd/points", context=ctx)
+        self.cloud = PointCloudChannel("/robotd/cloud", context=ctx)
         self.pose = PoseInFrameChannel("/robotd/pose", context=ctx)
         self.tf = FrameTransformsChannel("/tf", context=ctx)
         self.gps = LocationFixChannel("/robotd/gps", context=ctx)
@@ -248,6 +254,11 @@ class LiveStream:
             return
         epoch = self.time.epoch_ns(stamp_ns)
         self.points.log(point_cloud(points, colours, epoch), log_time=epoch)
+
+    def publish_cloud(self, data: bytes, stamp_ns: int) -> None:
+        """Every point of the mission so far (packed), for a 3D panel to show whole."""
+        epoch = self.time.epoch_ns(stamp_ns)
+        self.cloud.log(packed_cloud(data, epoch), log_time=epoch)
 
     def publish_pose(self, pose: RobotPose) -> None:
         epoch = self.time.epoch_ns(pose.stamp_ns)

@@ -92,6 +92,7 @@ def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Pat
     topics = seen["topics"]
     for topic in (
         "/robotd/points",
+        "/robotd/cloud",
         "/robotd/pose",
         "/tf",
         "/robotd/camera",
@@ -100,6 +101,8 @@ def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Pat
     ):
         assert topics[topic]["count"] > 0, (topic, topics[topic])
     assert topics["/robotd/status"]["schema"] == "robotd.Status"
+    # The whole cloud so far, not only the latest batch: a 3D panel shows the sweep whole.
+    assert topics["/robotd/cloud"]["maxPoints"] > topics["/robotd/points"]["maxPoints"]
     for topic, got in topics.items():
         if not got["count"]:
             continue  # no GPS fix indoors

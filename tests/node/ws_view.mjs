@@ -3,7 +3,8 @@
 // subscribes to every advertised channel, decodes each message with the schema its channel
 // advertised (protobuf FileDescriptorSet through protobufjs, or JSON), and after the given
 // seconds prints JSON: per topic the count, the schema, the first decoded message's
-// timestamp, and the message's log time, with the system clock at receipt.
+// timestamp, and the message's log time, with the system clock at receipt; for point
+// clouds the most points in one message.
 import wsProtocol from "@foxglove/ws-protocol";
 import protobuf from "protobufjs";
 import descriptor from "protobufjs/ext/descriptor/index.js";
@@ -50,6 +51,10 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
   try {
     const message = entry.decode(new Uint8Array(data.buffer, data.byteOffset, data.byteLength));
     topic.count += 1;
+    if (message.point_stride) {
+      const points = Buffer.from(message.data, "base64").length / message.point_stride;
+      topic.maxPoints = Math.max(topic.maxPoints ?? 0, points);
+    }
     if (topic.count === 1) {
       topic.logTimeNs = String(timestamp);
       topic.receivedNs = String(BigInt(Date.now()) * 1000000n);
