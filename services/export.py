@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services import pictures as pictures_module
 from services.geo import GeoAnchor, enu_to_geodetic
 
 Array = np.ndarray[Any, Any]
@@ -204,17 +205,30 @@ def path_geojson(
 
 
 def cloud_pictures(
-    xyz: Any, rgb: Any, path_xy: Sequence[tuple[float, float]], *, size: int = 900
+    xyz: Any,
+    rgb: Any,
+    path_xy: Sequence[tuple[float, float]],
+    *,
+    stations_xy: Sequence[tuple[float, float]] = (),
+    colour_range_m: float | None = None,
+    size: int = 900,
 ) -> tuple[bytes, bytes]:
-    """(top view PNG, perspective PNG): points in their colours, the path in red."""
+    """(top view PNG, perspective PNG): points in their colours, the path in red, the
+    stations numbered, a colour legend for distance; the top view with a scale bar and the
+    axes (it is to scale; the perspective is not)."""
     p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     colours = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[:, ::-1]  # to BGR
     finite = np.isfinite(p).all(axis=1)
     p, colours = p[finite], colours[finite]
     route = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    top = _render(p, colours, route, size, view="top")
-    perspective = _render(p, colours, route, size, view="perspective")
-    return _png(top), _png(perspective)
+    marks = np.asarray(stations_xy, dtype=np.float64).reshape(-1, 2)
+    pictures = []
+    for view in ("top", "perspective"):
+        image = _render(p, colours, route, marks, size, view=view)
+        if colour_range_m is not None:
+            pictures_module.colour_legend(image, colour_range_m, _JET_RGB)
+        pictures.append(_png(image))
+    return pictures[0], pictures[1]
 
 
 def _png(image: Array) -> bytes:
@@ -224,7 +238,9 @@ def _png(image: Array) -> bytes:
     return bytes(encoded.tobytes())
 
 
-def _render(points: Array, colours: Array, route: Array, size: int, *, view: str) -> Array:
+def _render(
+    points: Array, colours: Array, route: Array, marks: Array, size: int, *, view: str
+) -> Array:
     image = np.full((size, size, 3), 255, np.uint8)
     yaw, pitch = np.radians(-35.0), np.radians(55.0)
     rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
@@ -260,8 +276,14 @@ def _render(points: Array, colours: Array, route: Array, size: int, *, view: str
             cv2.circle(image, (int(u), int(v)), 2, tuple(int(c) for c in colour), -1)
     if len(route2) > 1:
         cv2.polylines(image, [pixels(route2).reshape(-1, 1, 2)], False, (0, 0, 255), 3, cv2.LINE_AA)
-    label = "top view (x east, y north)" if view == "top" else "perspective"
+    if len(marks):
+        marks2 = project(np.column_stack([marks, np.zeros(len(marks))]))
+        pictures_module.stations(image, [(int(u), int(v)) for u, v in pixels(marks2)])
+    label = "top view (x east, y north)" if view == "top" else "perspective (not to scale)"
     cv2.putText(image, label, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (40, 40, 40), 2, cv2.LINE_AA)
+    if view == "top":
+        pictures_module.scale_bar(image, scale)
+        pictures_module.axes(image)
     return image
 
 
@@ -291,7 +313,13 @@ def write_session(
     if anchor is not None:
         atomic_write(out / "path.geojson", path_geojson(path, stations_xy, anchor))
         written.append("path.geojson")
-    top, perspective = cloud_pictures(xyz, colours, [(x, y) for _, x, y, _ in path])
+    top, perspective = cloud_pictures(
+        xyz,
+        colours,
+        [(x, y) for _, x, y, _ in path],
+        stations_xy=stations_xy,
+        colour_range_m=colour_range_m,
+    )
     atomic_write(out / "cloud_top.png", top)
     atomic_write(out / "cloud_perspective.png", perspective)
     written += ["cloud_top.png", "cloud_perspective.png"]

@@ -58,7 +58,7 @@ from typing import IO, Any, Protocol
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from services.recording_schemas import SCHEMAS as SCHEMAS
+from services.schemas import SCHEMAS as SCHEMAS
 
 log = logging.getLogger("robotd.recording")
 

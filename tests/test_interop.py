@@ -146,7 +146,7 @@ def test_every_recorded_message_matches_its_topics_json_schema(tmp_path: Path) -
 
 
 def test_the_camera_topic_uses_foxgloves_own_schema_exactly() -> None:
-    from services.recording_schemas import SCHEMAS
+    from services.schemas import SCHEMAS
 
     assert _node("foxglove_schema.mjs", "CompressedImage") == SCHEMAS["/raw/camera"]
 
@@ -155,7 +155,7 @@ def test_the_status_message_matches_its_advertised_schema(tmp_path: Path) -> Non
     from jsonschema import validate
 
     from robot.daemon import Daemon
-    from services.stream import STATUS_SCHEMA
+    from services.schemas import STATUS_SCHEMA
 
     daemons: list[Daemon] = []
     run_sim(

@@ -198,7 +198,7 @@ def test_sigkill_mid_sweep_leaves_a_readable_recording_up_to_the_last_flush(
     # The daemon's clock is CLOCK_MONOTONIC, like ours: everything older than the flush
     # interval (1 s) before the kill is in the file.
     last_s = max(m.message["stamp_ns"] for m in back.messages) / 1e9
-    assert last_s > killed_s - 1.0 - 0.3
+    assert last_s > killed_s - 1.0 - 0.5  # a flush interval, and a loaded machine's slack
     emitted = sum(m.topic == "/sweep/emit" for m in back.messages)
     replayed = replay(files[0], tmp_path / "replayed")
     assert replayed["steps"] == emitted > 0

@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services import pictures
 from services.export import atomic_write
 from services.mapping.grid import OccupancyGrid
 
@@ -65,18 +66,30 @@ def yaml_text(grid: OccupancyGrid, image: str = "map.pgm") -> str:
     )
 
 
+#: The map picture's long side at least this many pixels (cells drawn as squares).
+PICTURE_MIN_PX = 800
+
+
 def png_bytes(grid: OccupancyGrid, path_xy: Sequence[tuple[float, float]]) -> bytes:
-    """Grey map (white free, black occupied, grey unknown) with the path in red, north up."""
+    """Grey map (white free, black occupied, grey unknown) with the path in red, north up,
+    each cell a square of whole pixels so the long side is at least 800 px, with a scale bar
+    and the axes."""
     p = grid.probability()
     # Contrast for the eye: free white, unknown map_server's 205 grey, occupied black.
     grey = np.interp(p, (0.0, FREE_THRESH, 0.5, OCCUPIED_THRESH, 1.0), (255, 250, 205, 60, 0))
     grey = np.where(grid.known(), grey, 205.0).astype(np.uint8)
-    image = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    zoom = max(1, math.ceil(PICTURE_MIN_PX / max(grey.shape)))
+    big = np.kron(grey[::-1], np.ones((zoom, zoom), np.uint8))  # north up: row 0 at the top
+    image = cv2.cvtColor(big, cv2.COLOR_GRAY2BGR)
     if len(path_xy) >= 2:
-        cells = grid.to_cells(np.asarray(path_xy, dtype=np.float64)) - 0.5
-        pts = np.round(cells * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(image, [pts], False, (0, 0, 255), 1, cv2.LINE_AA, 4)
-    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[::-1]))
+        cells = grid.to_cells(np.asarray(path_xy, dtype=np.float64))
+        u = cells[:, 0] * zoom
+        v = (grey.shape[0] - cells[:, 1]) * zoom
+        pts = np.round(np.stack([u, v], axis=1) * 16).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(image, [pts], False, (0, 0, 255), 2, cv2.LINE_AA, 4)
+    pictures.scale_bar(image, zoom / grid.resolution)
+    pictures.axes(image)
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image))
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
         raise RuntimeError("PNG encoding failed")
     return bytes(encoded.tobytes())

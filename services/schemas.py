@@ -1,4 +1,5 @@
-"""The JSON schema of every recorded topic (MCAP ``jsonschema`` encoding).
+"""The JSON schemas robotd declares: every recorded topic's (MCAP ``jsonschema`` encoding),
+and the live stream's ``/robotd/status``.
 
 Every message carries ``seq`` (one counter across all topics, from 1) and ``stamp_ns`` (the
 daemon's monotonic clock at the reading, in ns: what replay runs on); the message's MCAP
@@ -207,3 +208,34 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
     ),
 }
+
+
+_COUNT = {"type": "integer", "minimum": 0}
+#: ``/robotd/status``, once a second: what ``systemctl status`` says, as fields.
+STATUS_SCHEMA: dict[str, Any] = {
+    "title": "robotd.Status",
+    "type": "object",
+    "properties": {
+        "station": {**_COUNT, "description": "the station being swept (0 before the first)"},
+        "steps_done": _COUNT,
+        "steps_total": _COUNT,
+        "points": _COUNT,
+        "steps_failed": _COUNT,
+        "lidar": {"type": "string", "enum": ["ok", "degraded"]},
+        "motion_gate": {"type": "string", "enum": ["open", "paused", "unknown", "off"]},
+        "pauses": _COUNT,
+        "gps_fix": {"type": "boolean"},
+        "i2c_errors": _COUNT,
+        "i2c_error_percent": {"type": "number", "description": "per LIDAR sample taken"},
+        "blocked": {"type": "string", "description": "the ultrasonic that stopped the drive"},
+        "viewers": _COUNT,
+        "recording": {"type": "string", "description": "ok, off, or what stopped it"},
+        "stuck": {"type": "array", "items": {"type": "string"}, "description": "bus workers"},
+        "health": {"type": "string", "enum": ["ok", "degraded"]},
+        "worst_loop_lag_ms": {"type": "number", "minimum": 0},
+    },
+    "required": ["station", "steps_done", "steps_total", "points", "steps_failed", "lidar",
+                 "motion_gate", "pauses", "gps_fix", "i2c_errors", "i2c_error_percent",
+                 "blocked", "viewers", "recording", "stuck", "health", "worst_loop_lag_ms"],
+    "additionalProperties": False,
+}  # fmt: skip
