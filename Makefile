@@ -49,6 +49,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/map_real.py
 	$(BIN)/python bench/drift.py
 	$(BIN)/python bench/viewers.py --stalled 100 --slow
+	$(BIN)/python bench/recording.py
 
 # On the Raspberry Pi, as root: user, /opt/robotd venv, /etc/robotd/robotd.toml (kept if it
 # exists), the systemd unit, enabled. See systemd/install.sh.
