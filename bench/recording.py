@@ -67,9 +67,7 @@ def main() -> int:
     for name, f in (("recording off", off), ("recording on", on)):
         mb = f"{f['mb_per_sim_minute']:.2f}" if "bytes" in f else "-"
         ratio = f"{f['compression_ratio']:.2f}" if "bytes" in f else "-"
-        print(
-            f"{name:14}{f['cpu_s']:8.2f}{f['wall_s']:8.2f}{f['sim_s']:8.1f}{mb:>12}{ratio:>8}"
-        )
+        print(f"{name:14}{f['cpu_s']:8.2f}{f['wall_s']:8.2f}{f['sim_s']:8.1f}{mb:>12}{ratio:>8}")
     extra = on["cpu_s"] - off["cpu_s"]
     print(f"recording costs {extra:.2f} s CPU ({100 * extra / off['cpu_s']:.0f} %)")
     print(json.dumps({"pattern": "full" if args.full else "short", "off": off, "on": on}))

@@ -202,7 +202,8 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
     urg = daemon.maps.urg.mapper
     grid = urg.grid if urg is not None else daemon.maps.stations.grid
     if grid is None:
-        return {"occupied_cells": 0}
+        why = daemon.maps.stations.why_not or "no station was mapped"
+        return {"written": False, "why": why, "occupied_cells": 0}
     x0, y0 = chosen.stations[0]
     config = daemon.config
     height = (

@@ -167,3 +167,28 @@ def test_bad_log_lines_are_named(tmp_path: Path) -> None:
         list(read_carmen(carmen))
     with pytest.raises(FileNotFoundError, match="no such log"):
         list(read_carmen(tmp_path / "missing.log"))
+
+
+def test_map_png_shows_exactly_the_pgm_classes(tmp_path: Path) -> None:
+    """map.png must not draw free space where map.pgm (what a navigation stack reads) has
+    unknown: every picture pixel of a cell has that cell's PGM value (path aside)."""
+    import cv2
+
+    from services.mapping.files import pgm_bytes, png_bytes
+
+    mapper = Mapper(GridSettings(), start=POSE)
+    for scan in room_scans(3):
+        mapper.add(scan)
+    grid = mapper.grid
+    _, pixels = pgm_bytes(grid).split(b"255\n", 1)
+    rows, cols = grid.shape
+    pgm = np.frombuffer(pixels, np.uint8).reshape(rows, cols)
+    png = cv2.imdecode(np.frombuffer(png_bytes(grid, []), np.uint8), cv2.IMREAD_COLOR)
+    zoom = png.shape[0] // rows
+    assert zoom >= 1 and max(png.shape[:2]) >= 800
+    sampled = png[zoom // 2 :: zoom, zoom // 2 :: zoom, 0][:rows, :cols]
+    # Scale bar and axes are drawn in the bottom corners: compare the rest.
+    keep = np.ones_like(pgm, dtype=bool)
+    keep[-max(1, 100 // zoom) :, :] = False
+    assert (pgm == 254).sum() > 100 and (pgm == 0).sum() > 20
+    np.testing.assert_array_equal(sampled[keep], pgm[keep])

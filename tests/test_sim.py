@@ -178,3 +178,12 @@ def test_lidar_gone_for_5_s_degrades_and_resumes(
     messages = [r.getMessage() for r in caplog.records]
     assert any(m.startswith("lidar gone") for m in messages)
     assert any(m.startswith("lidar back") for m in messages)
+
+
+def test_a_run_without_a_map_says_why_in_its_summary(tmp_path: Path) -> None:
+    """The yard's level row sees mostly sky: no map can be made, and summary.json says so
+    (the hall's pattern has no tilt-0 row; its row at 5 degrees is mapped instead)."""
+    summary = short_run(tmp_path, "yard")
+    assert summary["occupancy_map"]["written"] is False
+    assert "fewer than 10" in summary["occupancy_map"]["why"]
+    assert not (tmp_path / "map.pgm").exists()

@@ -71,15 +71,16 @@ PICTURE_MIN_PX = 800
 
 
 def png_bytes(grid: OccupancyGrid, path_xy: Sequence[tuple[float, float]]) -> bytes:
-    """Grey map (white free, black occupied, grey unknown) with the path in red, north up,
+    """The map as map.pgm classes it (white free, black occupied, grey unknown) with the
+    path in red, north up,
     each cell a square of whole pixels so the long side is at least 800 px, with a scale bar
     and the axes."""
-    p = grid.probability()
-    # Contrast for the eye: free white, unknown map_server's 205 grey, occupied black.
-    grey = np.interp(p, (0.0, FREE_THRESH, 0.5, OCCUPIED_THRESH, 1.0), (255, 250, 205, 60, 0))
-    grey = np.where(grid.known(), grey, 205.0).astype(np.uint8)
+    # The PGM's classes exactly (free, occupied, unknown), so the picture shows what a
+    # navigation stack reading map.pgm will believe; the path in red on top.
+    grey = trinary(grid)
     zoom = max(1, math.ceil(PICTURE_MIN_PX / max(grey.shape)))
-    big = np.kron(grey[::-1], np.ones((zoom, zoom), np.uint8))  # north up: row 0 at the top
+    # North up (row 0 at the top), each cell a zoom x zoom square.
+    big: Array = np.repeat(np.repeat(grey[::-1], zoom, axis=0), zoom, axis=1).astype(np.uint8)
     image = cv2.cvtColor(big, cv2.COLOR_GRAY2BGR)
     if len(path_xy) >= 2:
         cells = grid.to_cells(np.asarray(path_xy, dtype=np.float64))

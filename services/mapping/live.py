@@ -78,7 +78,10 @@ class LiveMapping:
         """Match a station's ring into the map; log the correction, stream the map."""
         corrected = await self.worker.call(self.stations.add_station, points, pose, stamp_ns / 1e9)
         grid = self.stations.grid
-        if corrected is None or grid is None:
+        if corrected is None:
+            log.warning("map station not mapped: %s", self.stations.why_not)
+            return
+        if grid is None:
             return
         log.info(
             "map station=%d ring matched dx_m=%.3f dy_m=%.3f dyaw_deg=%.2f",

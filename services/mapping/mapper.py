@@ -169,7 +169,11 @@ ROBOT_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=400.0, prior_weight_
 
 
 class StationMapper:
-    """The 2D map of a pan/tilt LIDAR's horizontal ring (tilt 0), one scan per station.
+    """The 2D map of a pan/tilt LIDAR's horizontal ring, one scan per station.
+
+    The ring is the sweep's row nearest to tilt 0, if one lies within ``max_tilt_deg``:
+    its points' horizontal positions are exact whatever the tilt (the geometry is 3D), and
+    within a few degrees of level the beams still meet the walls, not the floor.
 
     The daemon hands it each station's sweep points (world frame, from odometry + compass);
     the ring becomes a scan in the robot's frame, matched to the map with the odometry
@@ -177,8 +181,10 @@ class StationMapper:
     station pose. Replay runs the same class on the same points.
     """
 
-    def __init__(self, grid: GridSettings | None = None, *, max_tilt_deg: float = 0.5) -> None:
+    def __init__(self, grid: GridSettings | None = None, *, max_tilt_deg: float = 5.0) -> None:
         self.mapper: Mapper | None = None
+        #: Why the last station gave no map ("" when it did).
+        self.why_not = ""
         self.grid_settings = grid
         self.max_tilt_deg = max_tilt_deg
         self.last_station: Pose | None = None
@@ -190,10 +196,21 @@ class StationMapper:
 
     def add_station(self, points: Any, pose: Pose, time_s: float = 0.0) -> Pose | None:
         """Map the ring of one station's points taken at ``pose`` (x, y, yaw); the matched
-        pose, or None when the ring has fewer than 10 points."""
-        ring = [p for p in points if p.ok and abs(p.tilt_deg) <= self.max_tilt_deg]
-        if len(ring) < 10:
+        pose, or None (``why_not`` says why) when there is no ring or it has fewer than 10
+        returns."""
+        tilts = {p.tilt_deg for p in points}
+        level = min(tilts, key=abs, default=None)
+        if level is None or abs(level) > self.max_tilt_deg:
+            self.why_not = f"no sweep row within {self.max_tilt_deg:g} deg of level"
             return None
+        ring = [p for p in points if p.ok and p.tilt_deg == level]
+        if len(ring) < 10:
+            self.why_not = (
+                f"the row at tilt {level:g} deg has {len(ring)} returns, fewer than 10 "
+                "(open sky, or out of range)"
+            )
+            return None
+        self.why_not = ""
         x, y, yaw = pose
         c, s = math.cos(yaw), math.sin(yaw)
         world = np.array([[p.x_m - x, p.y_m - y] for p in ring])
