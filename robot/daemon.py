@@ -127,7 +127,7 @@ class Daemon:
             self.write_outputs,
         )  # fmt: skip
         self.outputs = SessionOutputs(
-            out_dir, self.points, self.pose, self.gps, self.mission, self.maps
+            out_dir, self.points, self.pose, self.gps, self.mission, self.maps, self.time
         )
         self.stream: Any = None
         self.recorder: Recorder | NullRecorder = NullRecorder()
@@ -310,7 +310,7 @@ class Daemon:
                 loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
         start_sim = loop.time()
-        self.time = TimeBase(lambda: int(loop.time() * 1e9), self._epoch_ns)
+        self.time.use(lambda: int(loop.time() * 1e9))
         if self.stream_enabled:
             self._open_stream()  # first: a port taken fails here, before anything is open
         self._start_recording(loop)

@@ -18,6 +18,7 @@ from services.mapping.files import write_map
 from services.mapping.live import LiveMapping
 from services.points import COLOUR_RANGE_M, PointStore
 from services.pose import PoseService
+from services.timebase import TimeBase
 from services.workers import off_loop
 
 log = logging.getLogger("robotd.daemon")
@@ -34,8 +35,11 @@ class SessionOutputs:
         gps: GpsService,
         mission: Mission,
         maps: LiveMapping,
+        timebase: TimeBase,
     ) -> None:
         self.out_dir = out_dir
+        #: Times in the files are Unix epoch seconds: the loop's clock plus its offset.
+        self.time = timebase
         self.points, self.pose, self.gps, self.mission, self.maps = points, pose, gps, mission, maps
         #: Why the last write failed ("" when it did not): the daemon's exit status says so.
         self.error = ""
@@ -51,11 +55,14 @@ class SessionOutputs:
         stations = [(x, y) for x, y, _, _ in self.mission.done.poses]
         grid, trajectory = await self.maps.snapshot()
         out_dir = self.out_dir
+        offset_s = self.time.offset_ns / 1e9
 
         def job() -> list[str]:
-            written = write_session(out_dir, points, path, anchor, stations, COLOUR_RANGE_M)
+            unix_path = [(t + offset_s, x, y, yaw) for t, x, y, yaw in path]
+            written = write_session(out_dir, points, unix_path, anchor, stations, COLOUR_RANGE_M)
             if grid is not None:
-                written += [f.name for f in write_map(out_dir, grid, trajectory)]
+                unix_trajectory = [(t + offset_s, *rest) for t, *rest in trajectory]
+                written += [f.name for f in write_map(out_dir, grid, unix_trajectory)]
             return written
 
         return job

@@ -138,7 +138,12 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                 anchor = GeoAnchor(m["latitude_deg"], m["longitude_deg"], m["altitude_m"])
         except _BAD_MESSAGE:
             skipped += 1
-    path_rows = history.path()
+    # The outputs' times are Unix epoch seconds. The configuration, first in every file, is
+    # stamped on both clocks at once: its log time (epoch) less its stamp (the daemon's
+    # monotonic clock) is the offset the daemon had.
+    first = messages[0]
+    offset_s = (first.log_time_ns - int(first.message.get("stamp_ns", first.log_time_ns))) / 1e9
+    path_rows = [(t + offset_s, x, y, yaw) for t, x, y, yaw in history.path()]
     out_dir.mkdir(parents=True, exist_ok=True)
     written = write_session(out_dir, points, path_rows, anchor, stations, COLOUR_RANGE_M)
     station_map = StationMapper()
@@ -147,7 +152,8 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
     mapper = urg_map.mapper or station_map.mapper
     if mapper is not None:
-        written += [f.name for f in write_map(out_dir, mapper.grid, mapper.trajectory.rows())]
+        trajectory = [(t + offset_s, *rest) for t, *rest in mapper.trajectory.rows()]
+        written += [f.name for f in write_map(out_dir, mapper.grid, trajectory)]
     if readback.truncated:
         log.warning("recording ends early (%s): replayed up to its last record", readback.error)
     if skipped or readback.corrupt:

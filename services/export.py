@@ -155,10 +155,10 @@ def pcd_bytes(xyz: Any, rgb: Any, station: Any) -> bytes:
 
 
 def path_csv(path: Sequence[tuple[float, float, float, float]], anchor: GeoAnchor | None) -> bytes:
-    """Rows of (t_s, x_m, y_m, yaw_rad), with latitude/longitude when geo-referenced."""
+    """Rows of (Unix time s, x_m, y_m, yaw_rad), with latitude/longitude when geo-referenced."""
     out = io.StringIO()
     if anchor is None:
-        out.write("t_s,x_m,y_m,yaw_deg\n")
+        out.write("unix_time_s,x_m,y_m,yaw_deg\n")
         for t, x, y, yaw in path:
             out.write(f"{t:.3f},{x:.4f},{y:.4f},{np.degrees(yaw):.3f}\n")
     else:
@@ -166,7 +166,7 @@ def path_csv(path: Sequence[tuple[float, float, float, float]], anchor: GeoAncho
         lat, lon, _ = (
             enu_to_geodetic(anchor, enu) if len(enu) else (np.zeros(0), np.zeros(0), np.zeros(0))
         )
-        out.write("t_s,x_m,y_m,yaw_deg,latitude_deg,longitude_deg\n")
+        out.write("unix_time_s,x_m,y_m,yaw_deg,latitude_deg,longitude_deg\n")
         for (t, x, y, yaw), la, lo in zip(path, lat, lon, strict=True):
             out.write(f"{t:.3f},{x:.4f},{y:.4f},{np.degrees(yaw):.3f},{la:.8f},{lo:.8f}\n")
     return out.getvalue().encode("ascii")

@@ -37,6 +37,11 @@ class TimeBase:
         self._epoch_ns = epoch_ns or time.time_ns
         self.offset_ns = self._epoch_ns() - monotonic_ns()
 
+    def use(self, monotonic_ns: Callable[[], int]) -> None:
+        """Run on another monotonic clock from now on (the event loop's, once it runs)."""
+        self._monotonic_ns = monotonic_ns
+        self.offset_ns = self._epoch_ns() - monotonic_ns()
+
     def sync(self) -> None:
         """Read the offset again (the wall clock may have been corrected)."""
         offset = self._epoch_ns() - self._monotonic_ns()

@@ -26,6 +26,20 @@ from tests.helpers import ROOT, robotd, run_config
 NODE_DIR = ROOT / "tests" / "node"
 
 
+@pytest.fixture(scope="module")
+def yard(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
+    """One simulated run that records every topic: the yard (a GPS anchor, steps that see
+    only sky) with a URG on board. Returns its output directory and its daemon."""
+    import dataclasses
+
+    base = load_config(None)
+    with_urg = dataclasses.replace(base, urg=dataclasses.replace(base.urg, enabled=True))
+    out = tmp_path_factory.mktemp("yard")
+    daemons: list[Any] = []
+    run_sim(with_urg, "yard", out_dir=out, short=True, stream=False, on_daemon=daemons.append)
+    return out, daemons[0]
+
+
 def _node(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, Any]:
     node = shutil.which("node")
     if node is None or not (NODE_DIR / "node_modules").is_dir():
@@ -47,13 +61,12 @@ def _node(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, Any]:
 
 
 def test_mcap_indexed_reader_reads_every_message_of_a_recording_by_index(
-    tmp_path: Path,
+    yard: tuple[Path, Any],
 ) -> None:
-    run_sim(load_config(None), "room", out_dir=tmp_path, short=True, stream=False)
-    (recording,) = sorted((tmp_path / "state" / "recordings").glob("*.mcap"))
+    (recording,) = sorted((yard[0] / "state" / "recordings").glob("*.mcap"))
     ours = read_recording(recording)
     theirs = _node("mcap_indexed.mjs", str(recording))
-    assert theirs["messages"] == len(ours.messages) > 10_000
+    assert theirs["messages"] == len(ours.messages) > 5_000
     assert theirs["topics"] == dict(Counter(m.topic for m in ours.messages))
     # A chunk a (simulated) second, each with its message index; time never goes back.
     assert theirs["chunks"] > 100
@@ -114,19 +127,14 @@ def test_foxglove_client_decodes_every_channel_of_a_running_robotd(tmp_path: Pat
             assert abs(int(got["timestampNs"]) - log_ns) < 1_000_000_000, (topic, got)
 
 
-def test_every_recorded_message_matches_its_topics_json_schema(tmp_path: Path) -> None:
-    """The yard (a GPS anchor, steps that see only sky) with a URG on board: every message
-    checked by a JSON-schema validator against the schema its file declares for its topic."""
-    import dataclasses
-
+def test_every_recorded_message_matches_its_topics_json_schema(yard: tuple[Path, Any]) -> None:
+    """Every message of the yard run checked by a JSON-schema validator against the schema
+    its file declares for its topic."""
     from jsonschema import Draft202012Validator
     from mcap.reader import make_reader
 
-    base = load_config(None)
-    with_urg = dataclasses.replace(base, urg=dataclasses.replace(base.urg, enabled=True))
-    run_sim(with_urg, "yard", out_dir=tmp_path / "yard", short=True, stream=False)
     seen: Counter[str] = Counter()
-    for recording in sorted((tmp_path / "yard" / "state" / "recordings").glob("*.mcap")):
+    for recording in sorted((yard[0] / "state" / "recordings").glob("*.mcap")):
         with recording.open("rb") as stream:
             reader = make_reader(stream)
             validators: dict[int, Draft202012Validator] = {}
@@ -151,19 +159,9 @@ def test_the_camera_topic_uses_foxgloves_own_schema_exactly() -> None:
     assert _node("foxglove_schema.mjs", "CompressedImage") == SCHEMAS["/raw/camera"]
 
 
-def test_the_status_message_matches_its_advertised_schema(tmp_path: Path) -> None:
+def test_the_status_message_matches_its_advertised_schema(yard: tuple[Path, Any]) -> None:
     from jsonschema import validate
 
-    from robot.daemon import Daemon
     from services.schemas import STATUS_SCHEMA
 
-    daemons: list[Daemon] = []
-    run_sim(
-        load_config(None),
-        "room",
-        out_dir=tmp_path,
-        short=True,
-        stream=False,
-        on_daemon=daemons.append,
-    )
-    validate(daemons[0].status(), STATUS_SCHEMA)
+    validate(yard[1].status(), STATUS_SCHEMA)

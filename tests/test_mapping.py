@@ -184,6 +184,7 @@ def test_map_png_shows_exactly_the_pgm_classes(tmp_path: Path) -> None:
     rows, cols = grid.shape
     pgm = np.frombuffer(pixels, np.uint8).reshape(rows, cols)
     png = cv2.imdecode(np.frombuffer(png_bytes(grid, []), np.uint8), cv2.IMREAD_COLOR)
+    assert png is not None
     zoom = png.shape[0] // rows
     assert zoom >= 1 and max(png.shape[:2]) >= 800
     sampled = png[zoom // 2 :: zoom, zoom // 2 :: zoom, 0][:rows, :cols]

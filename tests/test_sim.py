@@ -66,7 +66,7 @@ def test_room_outputs_parse(room: tuple[dict[str, Any], Path]) -> None:
     assert set(np.unique(cloud["station"])) == {1, 2, 3}
     pcd = (out / "cloud.pcd").read_bytes()
     assert pcd.startswith(b"# .PCD v0.7") and f"POINTS {summary['points']}\n".encode() in pcd
-    assert (out / "path.csv").read_text().startswith("t_s,x_m,y_m,yaw_deg\n")
+    assert (out / "path.csv").read_text().startswith("unix_time_s,x_m,y_m,yaw_deg\n")
     assert (out / "cloud_top.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

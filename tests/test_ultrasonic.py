@@ -28,12 +28,32 @@ def sensor(
 
 
 def test_ultrasonic_measures_the_echo(pin_factory: MockFactory) -> None:
+    """On the wall clock and real threads, as on the robot. The echo thread's scheduling
+    adds to the pulse (a millisecond of a loaded machine is 17 cm), so this checks the range
+    roughly; the next test checks it exactly on simulated time."""
     us = sensor(pin_factory, 1.20)
     reading = us.read()
     assert reading.distance_m is not None
-    # Thread scheduling adds a little to the echo pulse of the mock pin.
-    assert reading.distance_m == pytest.approx(1.20, abs=0.08)
+    assert reading.distance_m == pytest.approx(1.20, abs=0.3)
     us.close()
+
+
+def test_ultrasonic_distance_is_exact_on_simulated_time() -> None:
+    """The same driver on the simulator's pins (edges stamped by its clock): no scheduling
+    in the way, so the range is the echo's to the micrometre."""
+    from robot.sim.robot import SimPinFactory
+
+    timing = ManualTiming()
+    factory = SimPinFactory(timing)
+    echo = factory.pin(25)
+    factory.pin(24, pin_class=EchoTriggerPin, echo_pin=echo, range_at=lambda: 1.2, synchronous=True)
+    us = Ultrasonic(
+        "front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing, pin_factory=factory
+    )
+    reading = us.read()
+    assert reading.distance_m == pytest.approx(1.20, abs=1e-6)
+    us.close()
+    factory.reset()
 
 
 def test_ultrasonic_unplugged_gives_no_reading_within_its_bound(

@@ -97,7 +97,7 @@ def png_bytes(grid: OccupancyGrid, path_xy: Sequence[tuple[float, float]]) -> by
 
 
 def trajectory_csv(trajectory: Sequence[tuple[float, ...]]) -> bytes:
-    lines = ["time_s,x_m,y_m,theta_rad"]
+    lines = ["unix_time_s,x_m,y_m,theta_rad"]
     lines += [f"{t:.6f},{x:.5f},{y:.5f},{th:.6f}" for t, x, y, th in trajectory]
     return ("\n".join(lines) + "\n").encode()
 
