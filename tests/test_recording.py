@@ -217,10 +217,12 @@ def test_sigkill_mid_sweep_leaves_a_readable_recording_up_to_the_last_flush(
     assert len(indexed) == len(back.messages)
     again = replay(recovered, tmp_path / "replayed-recovered")
     assert again["steps"] == replayed["steps"]
-    for name in ("cloud.ply", "map.pgm"):
+    # The same files (a map only once a station's ring was in), byte for byte.
+    assert again["outputs"] == replayed["outputs"]
+    for name in replayed["outputs"]:
         assert (tmp_path / "replayed-recovered" / name).read_bytes() == (
             tmp_path / "replayed" / name
-        ).read_bytes()
+        ).read_bytes(), name
 
 
 def test_a_full_disk_leaves_the_daemon_sweeping_and_degraded(tmp_path: Path) -> None:
