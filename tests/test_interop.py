@@ -165,3 +165,21 @@ def test_the_status_message_matches_its_advertised_schema(yard: tuple[Path, Any]
     from services.schemas import STATUS_SCHEMA
 
     validate(yard[1].status(), STATUS_SCHEMA)
+
+
+def test_the_foxglove_layout_shows_only_topics_robotd_streams() -> None:
+    """docs/foxglove-layout.json: every panel in the layout tree is configured, and every
+    topic it names is a channel the live stream opens."""
+    import re
+
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    streamed = set(
+        re.findall(r'Channel\("(/[a-z_/]+)"', (ROOT / "services" / "stream.py").read_text())
+    )
+    named = set(re.findall(r'"(/robotd/[a-z_]+|/tf)"', json.dumps(layout["configById"])))
+    assert named and named <= streamed, named - streamed
+
+    def panels(node: Any) -> list[str]:
+        return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
+
+    assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
