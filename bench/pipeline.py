@@ -24,8 +24,12 @@ import asyncio
 import json
 import math
 import statistics
+import sys
 import threading
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.viewer, from a checkout
 
 from drivers.emulated.lidar_lite import LidarLiteEmulator
 from drivers.emulated.smbus import EmulatedSMBus
@@ -107,7 +111,8 @@ def _viewer(
     port: int, latencies: list[float], stop: threading.Event, subscribed: threading.Event
 ) -> None:
     def on_message(log_time: int, _payload: bytes, _channel: dict[str, object]) -> None:
-        latencies.append((time.monotonic_ns() - log_time) / 1e6)  # log time: the oldest point
+        # The log time is epoch time (the oldest point's), so is the receipt.
+        latencies.append((time.time_ns() - log_time) / 1e6)
 
     asyncio.run(view(port, "/robotd/points", on_message, stop, subscribed))
 
