@@ -56,13 +56,18 @@ def test_ultrasonic_distance_is_exact_on_simulated_time() -> None:
     factory.reset()
 
 
+def unplugged(pin_factory: MockFactory, timing: ManualTiming) -> Ultrasonic:
+    """A sensor whose echo wire is not connected, on ``timing``."""
+    pin_factory.pin(25)
+    pin_factory.pin(24, pin_class=EchoTriggerPin, echo_pin=None, range_at=lambda: 1.0)
+    return Ultrasonic("front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing)
+
+
 def test_ultrasonic_unplugged_gives_no_reading_within_its_bound(
     pin_factory: MockFactory,
 ) -> None:
-    pin_factory.pin(25)
-    pin_factory.pin(24, pin_class=EchoTriggerPin, echo_pin=None, range_at=lambda: 1.0)
     timing = ManualTiming()
-    us = Ultrasonic("front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing)
+    us = unplugged(pin_factory, timing)
     reading = us.read()
     assert reading.reason == "no echo"
     assert timing.now_s <= 0.06 + 1e-9  # the rising edge's wait is the whole bound
@@ -86,10 +91,8 @@ class _HeldTiming(ManualTiming):
 def test_a_read_in_its_worker_thread_leaves_the_event_loop_running(
     pin_factory: MockFactory,
 ) -> None:
-    pin_factory.pin(25)
-    pin_factory.pin(24, pin_class=EchoTriggerPin, echo_pin=None, range_at=lambda: 1.0)
     timing = _HeldTiming()
-    us = Ultrasonic("front", 24, 25, timeout_s=0.06, cycle_s=0.0, timing=timing)
+    us = unplugged(pin_factory, timing)
 
     async def scenario() -> tuple[int, str]:
         read = asyncio.ensure_future(asyncio.to_thread(us.read))
