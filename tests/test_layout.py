@@ -8,6 +8,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -133,3 +135,20 @@ def test_the_readme_is_short_starts_with_the_two_commands_and_its_links_resolve(
             if "://" in target:
                 continue
             assert (ROOT / source).parent.joinpath(target).resolve().exists(), (source, target)
+
+
+def test_every_command_is_in_the_readmes_commands_table(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import re
+
+    from robot.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    commands = re.findall(r"^    ([a-z]+) ", capsys.readouterr().out, re.M)
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    table = readme.split("## Commands", 1)[1].split("\n## ", 1)[0]
+    assert len(commands) >= 9
+    missing = [name for name in commands if f"`robotd {name}" not in table]
+    assert not missing, missing
