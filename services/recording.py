@@ -31,7 +31,8 @@ Crash safety and indexing: the file is chunked (zstd) with a message index per c
 when closed cleanly, a summary, so viewers seek in it. A chunk is closed, flushed and
 fsynced at least every ``flush_s``: after a power cut the file reads back, by
 :func:`read_recording` or any streaming MCAP reader, up to its last closed chunk (at most
-``flush_s`` lost), and :func:`recover` rewrites it into an indexed file.
+``flush_s`` lost), and :func:`recover` rewrites it into an indexed file (the next
+:class:`Recorder` does so for every torn file it finds).
 A full disk (or any write error) stops recording with an error-level log; the daemon keeps
 sweeping and streaming and reports itself degraded.
 
@@ -121,6 +122,12 @@ class Recorder:
         )
         self._syncer.start()
         self._open()
+        #: Earlier files a power cut or SIGKILL left without a footer are rewritten into
+        #: indexed ones, in a thread of their own (a 256 MB file takes seconds).
+        self.recovering = threading.Thread(
+            target=self._recover_torn, name="robotd-recording-recover", daemon=True
+        )
+        self.recovering.start()
 
     def _now_s(self) -> float:
         """The recording's clock (the daemon's: simulated time in the simulator, so a
@@ -167,6 +174,23 @@ class Recorder:
         except OSError as exc:
             self._fail(exc)
         self._prune()
+
+    def _recover_torn(self) -> None:
+        current = set(self.files)
+        for path in sorted(self.settings.directory.glob("robotd-*.mcap")):
+            if path in current or not is_torn(path):
+                continue
+            try:
+                done = recover(path, path)
+            except (OSError, NotARecording) as exc:
+                log.warning("recording %s is torn and could not be recovered: %s", path.name, exc)
+                continue
+            log.info(
+                "recording %s was torn (%s): rewritten indexed, %d messages kept",
+                path.name,
+                done.error or "no footer",
+                done.messages,
+            )
 
     def _rotate_if_due(self) -> None:
         if self._file is None:
@@ -405,6 +429,23 @@ def read_recording(path: Path) -> Readback:
             truncated = True
             error = f"{type(exc).__name__}: {exc}"
     return Readback(messages, truncated, error, corrupt)
+
+
+#: An MCAP file ends with its magic; one that does not was cut off.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_torn(path: Path) -> bool:
+    """Whether the file lacks the magic a cleanly closed MCAP file ends with."""
+    try:
+        with path.open("rb") as stream:
+            stream.seek(0, os.SEEK_END)
+            if stream.tell() < len(MCAP_MAGIC):
+                return True
+            stream.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            return stream.read() != MCAP_MAGIC
+    except OSError:
+        return False
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from services.recording import (
     SCHEMAS,
     Recorder,
     RecordingSettings,
+    is_torn,
     read_recording,
 )
 from tests.helpers import robotd, run_config
@@ -361,3 +362,25 @@ def test_a_urg_on_the_robot_is_mapped_live_recorded_and_replayed(tmp_path: Path)
     replay(recording, tmp_path / "replayed")
     for name in ("map.pgm", "map.yaml", "trajectory.csv", "cloud.ply"):
         assert (tmp_path / "replayed" / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_the_next_start_rewrites_a_torn_recording_into_an_indexed_one(tmp_path: Path) -> None:
+    rec = _recorder(tmp_path, flush_s=0.05)
+    for i in range(300):
+        rec.record("/raw/nmea", i, {"data": f"$GPGGA,{i}"})
+        if i % 50 == 49:
+            rec.flush()
+    rec.close()
+    (first,) = sorted((tmp_path / "rec").glob("robotd-*.mcap"))
+    whole = first.read_bytes()
+    first.write_bytes(whole[: len(whole) * 2 // 3])  # a power cut two thirds in
+    assert is_torn(first)
+    readable = len(read_recording(first).messages)
+    again = _recorder(tmp_path)  # the daemon starting again
+    again.recovering.join(30)
+    again.close()
+    assert not is_torn(first)
+    with first.open("rb") as stream:
+        summary = SeekingReader(stream).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == readable > 100
