@@ -285,16 +285,16 @@ def _no_traceback(
 def test_every_cut_of_a_recording_replays_or_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
 ) -> None:
-    whole = _small_recording(tmp_path / "rec").read_bytes()
+    source = _small_recording(tmp_path / "rec")
+    whole = source.read_bytes()
     assert len(whole) < 20_000
+    topics = [m.topic for m in read_recording(source).messages]
     cut = tmp_path / "cut.mcap"
     seen: dict[tuple[int, bool], int] = {}
     for size in range(len(whole) + 1):
         cut.write_bytes(whole[:size])
         back = read_recording(cut)  # never raises for what is inside the file
-        assert [m.topic for m in back.messages] == [
-            m.topic for m in read_recording(_small_recording(tmp_path / "rec")).messages
-        ][: len(back.messages)]
+        assert [m.topic for m in back.messages] == topics[: len(back.messages)]
         seen.setdefault((len(back.messages), back.truncated), size)
     # Replay depends only on what reads back: one cut per distinct readback, through the CLI.
     codes = []

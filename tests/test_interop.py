@@ -24,6 +24,8 @@ from services.recording import read_recording
 from tests.helpers import ROOT, robotd, run_config
 
 NODE_DIR = ROOT / "tests" / "node"
+#: One worker runs this module, so the yard run below is made once, not once per worker.
+pytestmark = pytest.mark.xdist_group("interop")
 
 
 @pytest.fixture(scope="module")
