@@ -17,6 +17,10 @@ from services.pose import PoseService
 PUBLISH_S = 0.1
 CLOUD_S = 0.5
 STATUS_S = 1.0
+#: The whole cloud is sent no faster than this many bytes a second: a large cloud goes out
+#: less often, so what a stalled viewer's backlog holds stays a few MB (the gate drops such
+#: a viewer after stalled_viewer_s).
+CLOUD_BYTES_PER_S = 200_000
 
 
 def status_line(s: dict[str, Any], elapsed_s: float) -> str:
@@ -46,8 +50,8 @@ async def publish_live(
     camera_hz: float,
 ) -> None:
     """Forever: the pose and queued log lines every 0.1 s, each new GPS fix, the mission's
-    whole cloud twice a second while it grows (a 3D panel then shows every station's sweep,
-    not only the latest batch), a camera frame at ``camera_hz`` (with the motion boxes), the
+    whole cloud twice a second while it grows, less often once it passes 100 kB (a 3D panel
+    then shows every station's sweep, not only the latest batch), a camera frame at ``camera_hz`` (with the motion boxes), the
     status once a second.
     ``stream`` is a :class:`services.stream.LiveStream`, or None (nobody to tell)."""
     loop = asyncio.get_running_loop()
@@ -72,9 +76,10 @@ async def publish_live(
                 stream.publish_camera(frame.image, boxes, int(now * 1e9))
                 next_camera = now + 1.0 / camera_hz
             if now >= next_cloud and points.cloud_version != cloud_published:
-                stream.publish_cloud(bytes(points.cloud), int(now * 1e9))
+                data = bytes(points.cloud)
+                stream.publish_cloud(data, int(now * 1e9))
                 cloud_published = points.cloud_version
-                next_cloud = now + CLOUD_S
+                next_cloud = now + max(CLOUD_S, len(data) / CLOUD_BYTES_PER_S)
             if now >= next_status:
                 stream.publish_status(status(), int(now * 1e9))
                 next_status = now + STATUS_S
