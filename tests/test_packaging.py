@@ -24,10 +24,9 @@ def _run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Complet
 
 def test_the_sdist_installs_a_robotd_that_checks_and_simulates(tmp_path: Path) -> None:
     dist = tmp_path / "dist"
-    _run(
-        [sys.executable, "-m", "build", "--sdist", "--wheel", "--outdir", str(dist), str(ROOT)],
-        tmp_path,
-    )
+    # No --sdist/--wheel: build makes the sdist, then the wheel from the unpacked sdist, as
+    # an installer would, and leaves no build/ directory in the checkout.
+    _run([sys.executable, "-m", "build", "--outdir", str(dist), str(ROOT)], tmp_path)
     (sdist,) = dist.glob("robotd-*.tar.gz")
     (wheel,) = dist.glob("robotd-*.whl")
     with tarfile.open(sdist) as archive:
