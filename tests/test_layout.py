@@ -110,7 +110,14 @@ def test_the_papers_are_cited_by_their_authors_and_nothing_points_outside() -> N
     wrong = []
     for name in texts:
         text = (ROOT / name).read_text(encoding="utf-8").lower()
-        for needle in ("seed 000", "seed 001", "shared/seeds", "hardware.md", "design.md"):
+        for needle in (
+            "seed 000",
+            "seed 001",
+            "seed_00",
+            "shared/seeds",
+            "hardware.md",
+            "design.md",
+        ):
             if needle in text:
                 wrong.append(f"{name}: {needle}")
     assert not wrong, wrong

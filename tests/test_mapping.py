@@ -37,7 +37,7 @@ def room_scans(count: int, seed: int = 0) -> list[Scan]:
 # ---------------------------------------------------------------------- Eq. 1
 
 
-def test_kernel_is_seed_000_eq_1() -> None:
+def test_kernel_is_todas_eq_1() -> None:
     k = inhibition_kernel()
     assert k[1, 1] == 1.0
     assert np.all(k[[0, 0, 0, 1, 1, 2, 2, 2], [0, 1, 2, 0, 2, 0, 1, 2]] == np.float32(-1 / 20))

@@ -62,8 +62,8 @@ import numpy as np
 Array = np.ndarray[Any, Any]
 
 #: Eq. 1 of Toda: centre 1, the eight neighbours -1/20.
-SEED_000_CENTRE = 1.0
-SEED_000_NEIGHBOUR = -1.0 / 20.0
+TODA_EQ1_CENTRE = 1.0
+TODA_EQ1_NEIGHBOUR = -1.0 / 20.0
 
 Inhibition = Literal["eq1", "none", "recurrent"]
 
@@ -73,7 +73,7 @@ _NORMALISE = 3  # cells: the endpoint field is divided by its maximum within thi
 
 
 def inhibition_kernel(
-    centre: float = SEED_000_CENTRE, neighbour: float = SEED_000_NEIGHBOUR
+    centre: float = TODA_EQ1_CENTRE, neighbour: float = TODA_EQ1_NEIGHBOUR
 ) -> Array:
     """The 3 x 3 lateral-inhibition kernel of Eq. 1 as float32."""
     kernel = np.full((3, 3), neighbour, dtype=np.float32)
@@ -100,8 +100,8 @@ class GridSettings:
     clamp_min: float = -2.0
     clamp_max: float = 3.5
     inhibition: Inhibition = "eq1"
-    centre: float = SEED_000_CENTRE
-    neighbour: float = SEED_000_NEIGHBOUR
+    centre: float = TODA_EQ1_CENTRE
+    neighbour: float = TODA_EQ1_NEIGHBOUR
     #: Free-space updates end this far before the measured range (metres); see module doc.
     free_stop_m: float = 0.06
     #: Free-space updates reach at most this far (metres); long beams cost time, not accuracy.
