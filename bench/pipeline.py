@@ -3,8 +3,9 @@
 Runs the work of a sweep step as the daemon does it: ``LidarLiteV3.measure()`` over the
 emulated SMBus against the LIDAR-Lite emulator (acquisition time zero: the sensor never
 makes the pipeline wait), the configured filter over the step's samples, the geometry of
-Açıkel & Gökçen Eq. 5-10 with the head's mounting offsets, a :class:`SweepPoint`, and the live
-stream (foxglove-sdk) with a real WebSocket viewer subscribed over loopback; recording off.
+Açıkel & Gökçen Eq. 5-10 with the head's mounting offsets, a :class:`SweepPoint`, and the
+daemon's point store batching it to the live stream (foxglove-sdk) with a real WebSocket
+viewer subscribed over loopback; recording off.
 
 Figures (JSON, then a table):
 
@@ -36,11 +37,11 @@ from drivers.emulated.smbus import EmulatedSMBus
 from drivers.lidar_lite import LidarLiteV3
 from robot.config import Config
 from robot.wiring import head_geometry
-from services.export import distance_colours
 from services.filters import make_filter
-from services.geometry import world_point
-from services.messages import SweepPoint
+from services.odometry import Pose
+from services.points import PointStore
 from services.stream import LiveStream
+from services.sweep import step_point
 from tests.viewer import view
 
 LIDAR_MAX_HZ = 500.0
@@ -62,10 +63,9 @@ class Pipeline:
         self.filter = make_filter("median")
         self.head = head_geometry(Config())
         self.samples = samples
-        self.stream = stream
-        self.batch: list[SweepPoint] = []
+        self.points = PointStore()
+        self.points.stream = stream
         self.step = 0
-        self.last_flush_ns = 0
 
     def run_step(self) -> int:
         """One step; returns the measurements taken."""
@@ -74,36 +74,22 @@ class Pipeline:
         good = [r.distance_m for r in readings if r.distance_m is not None]
         distance = self.filter.estimate(good)
         pan, tilt = (self.step % 181) - 90.0, 10.0
-        world = world_point(distance, pan, tilt, self.head, 0.5, 0.2, 0.3)
         stamp = time.monotonic_ns()
-        x, y, z = (float(v) for v in world)
-        point = SweepPoint(
-            stamp_ns=stamp,
+        point = step_point(
             station=1,
             step=self.step,
+            attempt=1,
             pan_deg=pan,
             tilt_deg=tilt,
+            times_ns=(stamp, stamp, stamp),
+            pose=Pose(stamp, 0.5, 0.2, 0.3),
+            head=self.head,
             samples_m=tuple(good),
             range_m=distance,
-            x_m=x,
-            y_m=y,
-            z_m=z,
-            pose_x_m=0.5,
-            pose_y_m=0.2,
-            pose_yaw_rad=0.3,
-            first_sample_ns=stamp,
-            last_sample_ns=stamp,
         )
         self.step += 1
-        self.batch.append(point)
-        if len(self.batch) >= 20 or stamp - self.last_flush_ns >= 10_000_000:
-            self.stream.publish_points(
-                self.batch,
-                distance_colours([p.range_m for p in self.batch], 8.0),
-                self.batch[0].stamp_ns,
-            )
-            self.last_flush_ns = stamp
-            self.batch = []
+        # As the sweep hands a step to the daemon's point store: batched to the stream.
+        self.points.add(point)
         return len(readings)
 
 

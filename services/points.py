@@ -30,7 +30,8 @@ BATCH_NS = 10_000_000
 CLOUD_POINT = struct.Struct("<fffBBBB")
 
 
-def _packed(point: SweepPoint) -> bytes:
+def packed(point: SweepPoint) -> bytes:
+    """A measured point as the live stream carries it, coloured by its distance."""
     ((r, g, b),) = distance_colours([point.range_m], COLOUR_RANGE_M)
     return CLOUD_POINT.pack(point.x_m, point.y_m, point.z_m, int(r), int(g), int(b), 255)
 
@@ -38,7 +39,7 @@ def _packed(point: SweepPoint) -> bytes:
 class PointSink(Protocol):
     """Where batches of points go live (:class:`services.stream.LiveStream`)."""
 
-    def publish_points(self, points: list[SweepPoint], colours: object, stamp_ns: int) -> None: ...
+    def publish_points(self, data: bytes, stamp_ns: int) -> None: ...
 
 
 class PointStore:
@@ -54,7 +55,9 @@ class PointStore:
         #: Set once the cloud is released: nothing more to write.
         self.released = False
         self._index: dict[tuple[int, int], int] = {}
+        #: The points not yet streamed, and the same packed.
         self._batch: list[SweepPoint] = []
+        self._batch_data = bytearray()
         self._last_flush_ns = 0
         #: The measured points so far, packed as the live cloud carries them (x, y, z
         #: float32, red, green, blue, alpha uint8), and a counter that moves when it grows.
@@ -63,6 +66,10 @@ class PointStore:
 
     async def emit(self, point: SweepPoint) -> None:
         """A final step from the sweep (async: the sweep awaits its sink)."""
+        self.add(point)
+
+    def add(self, point: SweepPoint) -> None:
+        """Keep a final step: counted, logged if it failed, streamed in a batch if not."""
         self.recorder.record(
             "/sweep/emit",
             point.stamp_ns,
@@ -75,7 +82,7 @@ class PointStore:
             self._count(replaced, -1)
             self.points[self._index[key]] = point
             if replaced.ok:  # rare: a measured step measured again; the cloud is rebuilt
-                self.cloud = bytearray(b"".join(_packed(p) for p in self.points if p.ok))
+                self.cloud = bytearray(b"".join(packed(p) for p in self.points if p.ok))
                 self.cloud_version += 1
         else:
             self._index[key] = len(self.points)
@@ -91,9 +98,11 @@ class PointStore:
                 point.failed,
             )
             return
-        self._batch.append(point)
-        self.cloud += _packed(point)
+        data = packed(point)
+        self.cloud += data
         self.cloud_version += 1
+        self._batch.append(point)
+        self._batch_data += data
         # Batches keep the viewer's load low at high rates; at a sweep's usual pace every
         # point goes out at once.
         if len(self._batch) >= BATCH_POINTS or point.stamp_ns - self._last_flush_ns >= BATCH_NS:
@@ -108,12 +117,12 @@ class PointStore:
     def flush(self) -> None:
         """Send the points not yet streamed."""
         if self.stream is not None and self._batch:
-            colours = distance_colours([p.range_m for p in self._batch], COLOUR_RANGE_M)
             # Stamped with the oldest point: a viewer's latency counts from it.
-            self.stream.publish_points(self._batch, colours, self._batch[0].stamp_ns)
+            self.stream.publish_points(bytes(self._batch_data), self._batch[0].stamp_ns)
         if self._batch:
             self._last_flush_ns = self._batch[-1].stamp_ns
         self._batch = []
+        self._batch_data = bytearray()
 
     def release(self) -> None:
         """The mission is done and written: let its points go (the counts stay)."""

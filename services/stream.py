@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
 import threading
 import time
 from collections import deque
@@ -74,17 +73,14 @@ from foxglove.messages import (
 from foxglove.websocket import Client, ServerListener
 
 from drivers.gps import GpsFix
-from services.messages import SweepPoint
 from services.odometry import Pose as RobotPose
+from services.points import CLOUD_POINT
 from services.schemas import STATUS_SCHEMA
 from services.stream_gate import StreamGate, ViewerLimits
 from services.timebase import TimeBase
 
 log = logging.getLogger("robotd.stream")
 
-#: x y z float32, then red green blue alpha uint8: 16 bytes per point.
-POINT_STRIDE = 16
-_POINT = struct.Struct("<fffBBBB")
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 #: Log lines waiting for the publish task; past this the oldest are dropped (and counted).
 LOG_QUEUE_LINES = 1000
@@ -110,13 +106,6 @@ def _yaw_quaternion(yaw: float) -> Quaternion:
     return Quaternion(x=x, y=y, z=z, w=w)
 
 
-def point_cloud(points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> PointCloud:
-    data = bytearray()
-    for p, (r, g, b) in zip(points, colours, strict=True):
-        data += _POINT.pack(p.x_m, p.y_m, p.z_m, int(r), int(g), int(b), 255)
-    return packed_cloud(bytes(data), stamp_ns)
-
-
 def packed_cloud(data: bytes, stamp_ns: int) -> PointCloud:
     """A foxglove.PointCloud of points packed as :data:`services.points.CLOUD_POINT`."""
     u8, f32 = PackedElementFieldNumericType.Uint8, PackedElementFieldNumericType.Float32
@@ -133,7 +122,7 @@ def packed_cloud(data: bytes, stamp_ns: int) -> PointCloud:
         timestamp=_stamp(stamp_ns),
         frame_id="world",
         pose=Pose(position=Vector3(x=0, y=0, z=0), orientation=Quaternion(x=0, y=0, z=0, w=1)),
-        point_stride=POINT_STRIDE,
+        point_stride=CLOUD_POINT.size,
         fields=fields,
         data=data,
     )
@@ -219,11 +208,13 @@ class LiveStream:
         logging.getLogger().addHandler(self.handler)
         log.info("stream listening host=%s port=%d", host, self.port)
 
-    def publish_points(self, points: Sequence[SweepPoint], colours: Any, stamp_ns: int) -> None:
-        if not points:
+    def publish_points(self, data: bytes, stamp_ns: int) -> None:
+        """New points (packed as :data:`services.points.CLOUD_POINT`), stamped with the
+        oldest one's time."""
+        if not data:
             return
         epoch = self.time.epoch_ns(stamp_ns)
-        self.points.log(point_cloud(points, colours, epoch), log_time=epoch)
+        self.points.log(packed_cloud(data, epoch), log_time=epoch)
 
     def publish_cloud(self, data: bytes, stamp_ns: int) -> None:
         """Every point of the mission so far (packed), for a 3D panel to show whole."""
