@@ -70,8 +70,7 @@ class Daemon:
         self.out_dir = out_dir
         self.stream_enabled = config.stream.enabled if stream is None else stream
         #: What a user sees is stamped in epoch time (``epoch_ns``: the wall clock, None:
-        #: the system's); set up on the loop's clock when :meth:`run` starts.
-        self._epoch_ns = epoch_ns
+        #: the system's); on the loop's clock once :meth:`run` starts.
         self.time = TimeBase(time.monotonic_ns, epoch_ns)
         # One worker per bus: a wedged bus blocks its own worker, nothing else.
         self.i2c = DeviceWorker("i2c", inline=inline)
@@ -138,7 +137,7 @@ class Daemon:
         #: Set when the mission has ended (done, failed or cancelled).
         self.mission_done = asyncio.Event()
 
-    def _start_recording(self, loop: asyncio.AbstractEventLoop) -> None:
+    def _start_recording(self) -> None:
         """Open the recording and hand it to every service that reads a device."""
         r = self.config.recording
         if not r.enabled:
@@ -153,7 +152,7 @@ class Daemon:
                 camera_every_s=r.camera_every_s,
             ),
             config_toml=to_toml(self.config),
-            clock_ns=lambda: int(loop.time() * 1e9),
+            clock_ns=self.time.monotonic_ns,
             epoch_ns=self.time.now_ns,
             opener=self.robot.file_opener,
         )
@@ -313,7 +312,7 @@ class Daemon:
         self.time.use(lambda: int(loop.time() * 1e9))
         if self.stream_enabled:
             self._open_stream()  # first: a port taken fails here, before anything is open
-        self._start_recording(loop)
+        self._start_recording()
         try:
             async with asyncio.TaskGroup() as group:
                 tasks = [

@@ -49,9 +49,13 @@ class TimeBase:
             log.warning("system clock stepped by %+.3f s", (offset - self.offset_ns) / 1e9)
         self.offset_ns = offset
 
+    def monotonic_ns(self) -> int:
+        """Now on the daemon's clock."""
+        return self._monotonic_ns()
+
     def epoch_ns(self, monotonic_ns: int) -> int:
         """The epoch time of a monotonic stamp."""
         return monotonic_ns + self.offset_ns
 
     def now_ns(self) -> int:
-        return self.epoch_ns(self._monotonic_ns())
+        return self.epoch_ns(self.monotonic_ns())
