@@ -8,20 +8,44 @@ slow SD card never stalls the loop, and the simulator's clock stands still meanw
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from robot.mission import Mission
 from services.export import write_session
+from services.geo import GeoAnchor
 from services.gps_service import GpsService
 from services.mapping.files import write_map
+from services.mapping.grid import OccupancyGrid
 from services.mapping.live import LiveMapping
+from services.messages import SweepPoint
 from services.points import COLOUR_RANGE_M, PointStore
 from services.pose import PoseService
 from services.timebase import TimeBase
 from services.workers import off_loop
 
 log = logging.getLogger("robotd.daemon")
+
+
+def write_files(
+    out_dir: Path,
+    points: Sequence[SweepPoint],
+    path: Sequence[tuple[float, float, float, float]],
+    anchor: GeoAnchor | None,
+    stations_xy: Sequence[tuple[float, float]],
+    grid: OccupancyGrid | None,
+    trajectory: Sequence[tuple[float, ...]],
+    offset_s: float,
+) -> list[str]:
+    """Every output file of a session (the daemon's and replay's alike): the cloud, path and
+    pictures, and the map when there is one. ``path`` and ``trajectory`` rows start with
+    the daemon's monotonic seconds; the files carry Unix time, ``offset_s`` later."""
+    unix_path = [(t + offset_s, x, y, yaw) for t, x, y, yaw in path]
+    written = write_session(out_dir, points, unix_path, anchor, stations_xy, COLOUR_RANGE_M)
+    if grid is not None:
+        unix_trajectory = [(t + offset_s, *rest) for t, *rest in trajectory]
+        written += [f.name for f in write_map(out_dir, grid, unix_trajectory)]
+    return written
 
 
 class SessionOutputs:
@@ -58,12 +82,7 @@ class SessionOutputs:
         offset_s = self.time.offset_ns / 1e9
 
         def job() -> list[str]:
-            unix_path = [(t + offset_s, x, y, yaw) for t, x, y, yaw in path]
-            written = write_session(out_dir, points, unix_path, anchor, stations, COLOUR_RANGE_M)
-            if grid is not None:
-                unix_trajectory = [(t + offset_s, *rest) for t, *rest in trajectory]
-                written += [f.name for f in write_map(out_dir, grid, unix_trajectory)]
-            return written
+            return write_files(out_dir, points, path, anchor, stations, grid, trajectory, offset_s)
 
         return job
 

@@ -27,14 +27,12 @@ import numpy as np
 
 from drivers.urg import UrgParameters, UrgScan
 from robot.config import Config, ConfigError, load_config
+from robot.outputs import write_files
 from robot.wiring import head_geometry, range_filter
-from services.export import write_session
 from services.geo import GeoAnchor
-from services.mapping.files import write_map
 from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
 from services.messages import FailureKind, StepFailure, SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
-from services.points import COLOUR_RANGE_M
 from services.recording import NotARecording, read_recording
 from services.sweep import step_point
 
@@ -143,17 +141,22 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     # monotonic clock) is the offset the daemon had.
     first = messages[0]
     offset_s = (first.log_time_ns - int(first.message.get("stamp_ns", first.log_time_ns))) / 1e9
-    path_rows = [(t + offset_s, x, y, yaw) for t, x, y, yaw in history.path()]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = write_session(out_dir, points, path_rows, anchor, stations, COLOUR_RANGE_M)
     station_map = StationMapper()
     for number, (x, y, yaw, stamp_ns) in enumerate(station_poses, 1):
         station_points = sorted((p for p in points if p.station == number), key=lambda p: p.step)
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
     mapper = urg_map.mapper or station_map.mapper
-    if mapper is not None:
-        trajectory = [(t + offset_s, *rest) for t, *rest in mapper.trajectory.rows()]
-        written += [f.name for f in write_map(out_dir, mapper.grid, trajectory)]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = write_files(
+        out_dir,
+        points,
+        history.path(),
+        anchor,
+        stations,
+        mapper.grid if mapper is not None else None,
+        mapper.trajectory.rows() if mapper is not None else [],
+        offset_s,
+    )
     if readback.truncated:
         log.warning("recording ends early (%s): replayed up to its last record", readback.error)
     if skipped or readback.corrupt:
