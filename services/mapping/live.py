@@ -74,6 +74,12 @@ class LiveMapping:
             return None, []
         return await self.worker.call(lambda: (mapper.grid.snapshot(), mapper.trajectory.rows()))
 
+    async def _publish(self, grid: OccupancyGrid, pose: Pose, stamp_ns: int) -> None:
+        """The map (read on its worker) and the matched pose to the viewers, if any."""
+        if self.stream is not None:
+            cells = await self.worker.call(occupancy_percent, grid)
+            self.stream.publish_map(cells, grid.origin, grid.resolution, pose, stamp_ns)
+
     async def add_station(self, points: Sequence[SweepPoint], pose: Pose, stamp_ns: int) -> None:
         """Match a station's ring into the map; log the correction, stream the map."""
         corrected = await self.worker.call(self.stations.add_station, points, pose, stamp_ns / 1e9)
@@ -90,11 +96,8 @@ class LiveMapping:
             corrected[1] - pose[1],
             math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
         )
-        if self.stream is not None:
-            cells = await self.worker.call(occupancy_percent, grid)
-            # Stamped when sent: the map as it stands now (the station's time is in the log).
-            now_ns = int(asyncio.get_running_loop().time() * 1e9)
-            self.stream.publish_map(cells, grid.origin, grid.resolution, corrected, now_ns)
+        # Stamped when sent: the map as it stands now (the station's time is in the log).
+        await self._publish(grid, corrected, int(asyncio.get_running_loop().time() * 1e9))
 
     async def follow_urg(
         self,
@@ -137,10 +140,7 @@ class LiveMapping:
                 self.urg.add, Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), odometry
             )
             grid = self.urg.grid
-            if self.stream is not None and grid is not None and now >= next_publish:
-                cells = await self.worker.call(occupancy_percent, grid)
-                self.stream.publish_map(
-                    cells, grid.origin, grid.resolution, corrected, int(now * 1e9)
-                )
+            if grid is not None and now >= next_publish:
+                await self._publish(grid, corrected, int(now * 1e9))
                 next_publish = now + URG_MAP_PUBLISH_S
             await asyncio.sleep(period_s)
