@@ -193,6 +193,9 @@ class StreamGate:
                 )
             except BaseException as exc:  # handed to the constructor's caller
                 failure.append(exc)
+                # Closed here, in its thread: left to the garbage collector, the loop's
+                # __del__ runs at exit and prints a traceback after the one-line error.
+                self._loop.close()
                 started.set()
                 return
             started.set()
