@@ -2,14 +2,16 @@
 
 A URG-04LX model (682 beams, 240 deg, 12 scans/s as in the paper) stands still in the
 ``room`` scenario (walls vibrating by about the sensor's noise) or among the swaying,
-leafy ``trees``; every scan is matched to the map and then added to it (no "skip while
-static": that is what the paper measures). The pose error dx, dy, dtheta against the true,
-constant pose is printed over time and at the end, for each update variant:
+leafy ``trees``. The pose error dx, dy, dtheta against the true, constant pose is printed
+over time and at the end, for each variant:
 
-* ``paper``: Eq. 1 lateral inhibition, free space carved up to the measured range;
+* ``paper``: Toda's loop as the paper measures it, every scan matched and then added to the
+  map at its matched pose; Eq. 1 lateral inhibition, free space carved to the range;
 * ``paper-no-li``: the same without lateral inhibition (the paper's control);
-* ``robotd``: Eq. 1 plus free space stopped ``free_stop_m`` short of the range (grid.py);
-* ``robotd-no-li``: that free-space model without lateral inhibition.
+* ``robotd``: robotd's mapper as ``robotd map`` runs it (Eq. 1, free space stopped
+  ``free_stop_m`` short of the range, keyframes and the standing hold of
+  ``services.mapping.mapper.StillSettings``);
+* ``robotd-no-li``: the same without lateral inhibition.
 
 Defaults are the paper's durations: one hour (43,200 scans) in the room, 38 minutes
 (27,360) among the trees. ``--scans`` sets a shorter run (CI runs a short form through
@@ -37,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.grid import GridSettings
-from services.mapping.mapper import Mapper, Scan
+from services.mapping.mapper import EVERY_SCAN, Mapper, Pose, Scan
 from services.mapping.matcher import MatchSettings
 
 SCANS_PER_S = 12.0
@@ -55,16 +57,27 @@ VARIANTS: dict[str, GridSettings] = {
     "robotd": GridSettings(field="endpoints", inhibition="eq1"),
     "robotd-no-li": GridSettings(field="endpoints", inhibition="none"),
 }
-#: A lidar standing still: each match is pulled toward the prediction (weights per m^2 and
-#: rad^2: 20 and 80 squared, Cartographer's 10 and 40 doubled), and the prediction's velocity
-#: is smoothed (gain 0.1): one scan's heading jitter drops from 64 to 23 mdeg sd; ten
-#: seconds of start-up scans go in at the origin (the map frame is their average: 12 scans
-#: left it 0.1 deg off, 120 scans 0.01 deg); two final bicubic iterations, because
-#: bilinear interpolation's corners let a static pose creep (5.4 mm after 6,000 scans,
-#: 3.2 mm with them; services/mapping/matcher.py).
-MATCH = MatchSettings(prior_weight_xy=400.0, prior_weight_theta=6400.0, bicubic_iterations=2)
-VELOCITY_GAIN = 0.1
-SETTLE_SCANS = 120
+#: The ``paper`` variants measure Toda's loop itself: every scan into the map at its matched
+#: pose (``EVERY_SCAN``), each match pulled toward the prediction (weights per m^2 and rad^2:
+#: 20 and 80 squared), the prediction's velocity smoothed (gain 0.1), ten seconds of start-up
+#: scans at the origin and two final bicubic iterations, as this bench ran it before robotd's
+#: mapper learnt to stand still. The ``robotd`` variants use the mapper exactly as ``robotd
+#: map`` does (its defaults: keyframes and the hold of ``StillSettings``), so the figures
+#: here are the figures of the command.
+PAPER_MATCH = MatchSettings(prior_weight_xy=400.0, prior_weight_theta=6400.0, bicubic_iterations=2)
+PAPER_VELOCITY_GAIN = 0.1
+PAPER_SETTLE_SCANS = 120
+
+
+def make_mapper(variant: str, start: Pose, grid: GridSettings | None = None) -> Mapper:
+    """The mapper of one variant, standing at ``start``."""
+    settings = grid or VARIANTS[variant]
+    if variant.startswith("paper"):
+        return Mapper(
+            settings, PAPER_MATCH, start=start, settle_scans=PAPER_SETTLE_SCANS,
+            velocity_gain=PAPER_VELOCITY_GAIN, still=EVERY_SCAN,
+        )  # fmt: skip
+    return Mapper(settings, start=start)
 
 
 @dataclass
@@ -95,16 +108,21 @@ def run(
     seed: int = 0,
     reports: int = 12,
     settings: GridSettings | None = None,
+    start_shift_m: tuple[float, float] = (0.0, 0.0),
 ) -> DriftRun:
-    """One static-lidar run; returns the pose error series and the final error."""
+    """One static-lidar run; returns the pose error series and the final error.
+
+    ``start_shift_m`` moves the mapper's start (and so the grid) against the world: the
+    error is then measured from the moved start, where the mapper believes it stands."""
     grid = settings or VARIANTS[variant]
     scene = scenario(name, seed)
-    pose, height = STANDS[name]
+    truth, height = STANDS[name]
+    pose = (truth[0] + start_shift_m[0], truth[1] + start_shift_m[1], truth[2])
     # Each wall's measured position moves by an independent 5 mm (sd) every scan, on top of
     # the per-beam noise of 10 mm or 0.75 % of the range: "about the sensor's noise".
     vibration = 0.005 if name == "room" else 0.0
-    scanner = SimScanner(scene.world, pose, height, wall_vibration_m=vibration, seed=seed)
-    mapper = Mapper(grid, MATCH, start=pose, settle_scans=SETTLE_SCANS, velocity_gain=VELOCITY_GAIN)
+    scanner = SimScanner(scene.world, truth, height, wall_vibration_m=vibration, seed=seed)
+    mapper = make_mapper(variant, pose, grid)
     angles = urg_angles()
     result = DriftRun(
         name, variant, scans, scans / SCANS_PER_S / 60.0, grid.inhibition, grid.free_stop_m
@@ -164,6 +182,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, help="scans per run (default: the paper's length)")
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--shift-cm", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"),
+        help="move the mapper's start (and grid) by this much against the world",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
     names = ("room", "trees") if args.scenario == "both" else (args.scenario,)
@@ -171,7 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         for variant in args.variants:
             started = time.perf_counter()
-            r = run(name, variant, args.scans or FULL_SCANS[name], seed=args.seed)
+            shift = (args.shift_cm[0] / 100.0, args.shift_cm[1] / 100.0)
+            r = run(name, variant, args.scans or FULL_SCANS[name], seed=args.seed,
+                    start_shift_m=shift)  # fmt: skip
             runs.append(r)
             print(series_table(r), flush=True)
             print(f"  ({time.perf_counter() - started:.0f} s wall)\n", flush=True)

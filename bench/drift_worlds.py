@@ -7,15 +7,16 @@ too, and the start shifted by a random fraction of a cell, so the result cannot 
 where the grid happens to sit. A static URG-04LX model (682 beams, 1 cm / 0.75 % noise,
 12 scans/s) is matched scan by scan through each entry point robotd has:
 
-* ``bench``: the settings ``bench/drift.py`` uses (prior pull, start-up frame, bicubic);
-* ``map``: what ``robotd map`` uses (``Mapper`` with its defaults);
-* ``live``: the daemon's live URG mapping (``RobotScanMapper``, the odometry pose given).
+* ``map``: what ``robotd map`` uses (``Mapper`` with its defaults), which is also what
+  ``bench/drift.py``'s ``robotd`` variant uses (one constructor, ``bench.drift.make_mapper``);
+* ``live``: the daemon's live URG mapping (``RobotScanMapper``, the odometry + compass pose
+  given, here the true, constant one).
 
 For each entry point it reports the distribution over worlds (median, 95th percentile,
 worst) of the final |dxy| and |dtheta| and of the largest excursion during the run. Prints
 a table and a JSON line. ``--worlds`` and ``--scans`` set the size (an hour is 43,200).
 
-    python bench/drift_worlds.py --worlds 20 --scans 43200
+    python bench/drift_worlds.py --worlds 20 --scans 43200 --jobs 2
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import random
 import sys
 import time
@@ -33,13 +35,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.drift import MATCH, SCANS_PER_S, SETTLE_SCANS, VELOCITY_GAIN
+from bench.drift import SCANS_PER_S, make_mapper
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.world import Trunk, Walker, Wall, World, box
 from services.mapping.grid import GridSettings
-from services.mapping.mapper import Mapper, RobotScanMapper, Scan
+from services.mapping.mapper import RobotScanMapper, Scan
 
-ENTRY_POINTS = ("bench", "map", "live")
+ENTRY_POINTS = ("map", "live")
 KINDS = ("room", "corridor", "hall", "clutter")
 
 
@@ -145,11 +147,7 @@ def run(drawn: Drawn, world: World, entry: str, scans: int, seed: int) -> Outcom
     scanner = SimScanner(world, pose, 0.8, seed=seed + drawn.index)
     angles = urg_angles()
     live = RobotScanMapper()
-    mapper = (
-        Mapper(GridSettings(), MATCH, start=pose, settle_scans=SETTLE_SCANS, velocity_gain=VELOCITY_GAIN)
-        if entry == "bench"
-        else Mapper(GridSettings(), start=pose)
-    )  # fmt: skip
+    mapper = make_mapper("robotd", pose, GridSettings())
     worst_xy = worst_th = 0.0
     x, y, th = pose
     for k in range(scans):
@@ -169,6 +167,12 @@ def run(drawn: Drawn, world: World, entry: str, scans: int, seed: int) -> Outcom
     )
 
 
+def _run(job: tuple[int, int, str, int]) -> Outcome:
+    index, seed, entry, scans = job
+    drawn, world = draw(index, seed)
+    return run(drawn, world, entry, scans, seed)
+
+
 def distribution(values: list[float]) -> dict[str, float]:
     a = np.asarray(values)
     return {
@@ -184,14 +188,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, default=1500, help="scans per run (an hour: 43200)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--entries", nargs="+", choices=ENTRY_POINTS, default=list(ENTRY_POINTS))
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes")
     parser.add_argument("--json", type=Path, help="also write every outcome here")
     args = parser.parse_args(argv)
     outcomes: list[Outcome] = []
     worlds = [draw(i, args.seed) for i in range(args.worlds)]
     started = time.perf_counter()
-    for drawn, world in worlds:
-        for entry in args.entries:
-            outcomes.append(run(drawn, world, entry, args.scans, args.seed))
+    jobs = [(d.index, args.seed, e, args.scans) for d, _ in worlds for e in args.entries]
+    if args.jobs > 1:
+        with multiprocessing.Pool(args.jobs) as pool:
+            outcomes = pool.map(_run, jobs, chunksize=1)
+    else:
+        outcomes = [_run(job) for job in jobs]
     summary: dict[str, dict[str, dict[str, float]]] = {}
     print(f"{args.worlds} worlds x {args.scans} scans ({args.scans / SCANS_PER_S / 60:.1f} min), "
           f"{time.perf_counter() - started:.0f} s wall")  # fmt: skip

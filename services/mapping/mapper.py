@@ -8,13 +8,16 @@ sits ``sensor_offset`` (x forward, y left, metres) from the base, as on the Bree
 
 Odometry is optional: with it, each scan's first guess is the last pose moved by the
 odometry increment (and, if the matcher has prior weights, pulled toward it); without it, the
-last pose moved by the last scan's matched motion (constant velocity). The first scan is put into the map at the starting pose.
+last pose moved by the last scan's matched motion (constant velocity). The first scan is put
+into the map at the starting pose. A robot standing still is mapped by the rules of
+:class:`StillSettings`, so that its pose cannot creep.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,6 +75,50 @@ class MapperStats:
         return self.seconds.array()[:, 0]
 
 
+@dataclass(frozen=True)
+class StillSettings:
+    """How a robot standing still is mapped, so that its pose cannot creep.
+
+    Adding every scan to the map at its matched pose is a feedback loop: each match's small
+    bias (occlusion edges, grazing walls, the grid's cells) is written into the map, the next
+    scan is matched against it, and a static pose walks (Toda's experiments measure that
+    loop). Two rules break it (docs/mapping.md has the figures):
+
+    * **Keyframes.** While the matched pose stays within ``still_m`` / ``still_deg`` of the
+      last keyframe, a scan goes into the map at the keyframe's pose (it sharpens the map;
+      no match's error reaches it); beyond, it goes in at its own pose as a new keyframe.
+      (Keyframes 5 cm / 1 deg apart, as GMapping or Cartographer insert, with the scans in
+      between left out, made the moving robot's live URG map worse: 2.7 cm / 0.71 deg mean
+      final error over six seeds against 2.4 cm / 0.47 deg.)
+    * **Hold.** A scan within the sensor's noise of the scan ``window_s`` earlier (fewer than
+      ``changed_fraction`` of the returns seen in both differ by more than three sigma,
+      sigma = max(``noise_m``, ``noise_fraction`` x range)) was taken standing still; the
+      robot stands while its scans match the one it stopped at and, with odometry, the
+      wheels' summed motion stays within the still limits. Standing, the prediction is no
+      motion, each match is pulled toward it (``hold_weight_*``, per m^2 and rad^2 per beam:
+      40 and 160 squared), and the pose is the average of the last ``average_scans``
+      matches. A moving robot changes its scans, so the hold lets go at once; a person
+      walking past a standing robot in a sparse hall changes about a fifth of them.
+    """
+
+    still_m: float = 0.01
+    still_deg: float = 0.2
+    hold_weight_xy: float = 1600.0
+    hold_weight_theta: float = 25600.0
+    noise_m: float = 0.01
+    noise_fraction: float = 0.01
+    changed_fraction: float = 0.3
+    window_s: float = 1.0
+    average_scans: int = 100
+
+
+#: Toda's update, which the paper measures: every scan into the map at its matched pose, no
+#: hold (bench/drift.py's ``paper`` variants).
+EVERY_SCAN = StillSettings(
+    still_m=0.0, still_deg=0.0, hold_weight_xy=0.0, hold_weight_theta=0.0, changed_fraction=0.0
+)
+
+
 class Mapper:
     """Occupancy grid + scan matcher + trajectory; ``add`` one scan at a time."""
 
@@ -84,6 +131,7 @@ class Mapper:
         sensor_offset: tuple[float, float] = (0.0, 0.0),
         settle_scans: int = 1,
         velocity_gain: float = 1.0,
+        still: StillSettings | None = None,
     ) -> None:
         self.grid = OccupancyGrid(grid)
         self.matcher = ScanMatcher(match)
@@ -95,6 +143,18 @@ class Mapper:
         self.velocity: Pose = (0.0, 0.0, 0.0)
         #: Weight of the newest matched motion in the predicted velocity (1: no smoothing).
         self.velocity_gain = velocity_gain
+        self.still = still or StillSettings()
+        #: Where the last keyframe went into the map (None: none yet).
+        self.keyframe: Pose | None = None
+        #: Whether the last scan was taken standing still.
+        self.standing = False
+        #: The last second's scans (time, ranges), for telling standing from moving, and
+        #: the scan a standing robot is compared with.
+        self._recent: deque[tuple[float, Array]] = deque(maxlen=32)
+        self._reference: Array | None = None
+        self._candidate: Array | None = None
+        self._standing_scans = 0
+        self._odometry_standing: Pose = (0.0, 0.0, 0.0)
         #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
@@ -114,7 +174,48 @@ class Mapper:
         """Localise ``scan`` (given the odometry increment since the last scan), then map it
         (unless ``insert`` is False: matched only)."""
         pts, ranges = self.points(scan)
-        return self.add_points(pts, ranges, odometry, scan.time_s, insert=insert)
+        unchanged = self._unchanged(scan)
+        wheels_still = True
+        if odometry is not None:
+            # With odometry, standing also needs the wheels' motion since the robot stopped
+            # (summed: a slow creep adds up) to stay within the still limits.
+            moved = compose(self._odometry_standing, odometry) if self.standing else odometry
+            wheels_still = self._within(moved, self.still.still_m, self.still.still_deg)
+            self._odometry_standing = moved if wheels_still else (0.0, 0.0, 0.0)
+        return self.add_points(
+            pts, ranges, odometry, scan.time_s, insert=insert, still=unchanged and wheels_still
+        )
+
+    @staticmethod
+    def _within(motion: Pose, metres: float, degrees: float) -> bool:
+        return (
+            math.hypot(motion[0], motion[1]) <= metres and abs(math.degrees(motion[2])) <= degrees
+        )
+
+    def _unchanged(self, scan: Scan) -> bool:
+        """Whether ``scan`` differs by no more than the sensor's noise from the scan taken
+        ``window_s`` before it (standing: from the scan the robot stopped at)."""
+        st = self.still
+        recent = self._recent
+        reference = self._reference
+        if reference is None:
+            older = [r for t, r in recent if t <= scan.time_s - st.window_s]
+            # The first second, or no timestamps: the oldest scan kept (up to 32 back).
+            reference = older[-1] if older else recent[0][1] if recent else None
+        recent.append((scan.time_s, scan.ranges_m))
+        self._candidate = reference
+        if reference is None or reference.shape != scan.ranges_m.shape:
+            return False
+        if st.changed_fraction <= 0.0:
+            return False
+        now = scan.ranges_m
+        both = scan.valid() & np.isfinite(reference) & (reference >= scan.min_range_m)
+        both &= reference <= scan.max_range_m
+        if int(both.sum()) < 10:
+            return False
+        sigma = np.maximum(st.noise_m, st.noise_fraction * now[both])
+        changed = np.abs(now[both] - reference[both]) > 3.0 * sigma
+        return float(changed.mean()) < st.changed_fraction
 
     def add_points(
         self,
@@ -124,29 +225,63 @@ class Mapper:
         time_s: float = 0.0,
         *,
         insert: bool = True,
+        still: bool = False,
     ) -> Pose:
-        """:meth:`add` for a scan already turned into base-frame points (N, 2) and ranges."""
+        """:meth:`add` for a scan already turned into base-frame points (N, 2) and ranges
+        (``still``: the scan and the odometry say the robot stood still, see
+        :class:`StillSettings`)."""
         started = time.perf_counter()
-        # Without odometry the guess is a constant-velocity prediction: the last scan's
-        # matched motion again (zero for a sensor standing still).
-        guess = compose(self.pose, self.velocity if odometry is None else odometry)
+        ms = self.matcher.settings
+        weights = (ms.prior_weight_xy, ms.prior_weight_theta)
+        if still:
+            guess = self.pose
+            weights = (weights[0] + self.still.hold_weight_xy,
+                       weights[1] + self.still.hold_weight_theta)  # fmt: skip
+        else:
+            # Without odometry the guess is a constant-velocity prediction: the last scan's
+            # matched motion again.
+            guess = compose(self.pose, self.velocity if odometry is None else odometry)
         if self.stats.scans >= self.settle_scans and len(pts) >= 3:
-            result = self.matcher.match(self.grid, pts, guess, prior=guess)
+            result = self.matcher.match(self.grid, pts, guess, prior=guess, weights=weights)
             moved = relative(self.pose, result.pose)
-            # The prediction's velocity is smoothed: raw, a static sensor's jitter would be
-            # predicted back doubled (the last error again, plus its difference).
-            b = self.velocity_gain
-            self.velocity = tuple(  # type: ignore[assignment]
-                (1.0 - b) * v + b * m for v, m in zip(self.velocity, moved, strict=True)
-            )
-            self.pose = result.pose
+            if still:
+                # Standing: the pose is the average of the matches since the robot stopped
+                # (the last ``average_scans`` of them), not the last one.
+                if not self.standing:
+                    self._reference = self._candidate
+                self._standing_scans = min(self._standing_scans + 1, self.still.average_scans)
+                k = self._standing_scans + 1
+                self.pose = compose(self.pose, (moved[0] / k, moved[1] / k, moved[2] / k))
+                self.velocity = (0.0, 0.0, 0.0)
+            else:
+                self._standing_scans = 0
+                self._reference = None
+                self.pose = result.pose
+                # The prediction's velocity is smoothed: raw, a sensor's jitter would be
+                # predicted back doubled (the last error again, plus its difference).
+                b = self.velocity_gain
+                self.velocity = tuple(  # type: ignore[assignment]
+                    (1.0 - b) * v + b * m for v, m in zip(self.velocity, moved, strict=True)
+                )
+            self.standing = still
         else:
             self.pose = guess
         if insert and len(pts):
-            self.insert(pts, ranges)
+            self.insert(pts, ranges, self._insertion_pose())
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
         self.trajectory.append(time_s, *self.pose)
+        return self.pose
+
+    def _insertion_pose(self) -> Pose:
+        """Where this scan goes into the map: the last keyframe's pose, or its own."""
+        if self.keyframe is None or self.stats.scans < self.settle_scans:
+            self.keyframe = self.pose
+            return self.pose
+        moved, st = relative(self.keyframe, self.pose), self.still
+        if self._within(moved, st.still_m, st.still_deg):
+            return self.keyframe
+        self.keyframe = self.pose
         return self.pose
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:

@@ -169,8 +169,10 @@ class ScanMatcher:
         guess: tuple[float, float, float],
         *,
         prior: tuple[float, float, float] | None = None,
+        weights: tuple[float, float] | None = None,
     ) -> Match:
-        """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit."""
+        """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit,
+        pulled toward ``prior`` with ``weights`` (per m^2, per rad^2; default: the settings')."""
         s = self.settings
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         x, y, th = guess
@@ -180,9 +182,10 @@ class ScanMatcher:
         hessian = np.eye(3)
         score = 0.0
         score_field = np.zeros(1)
-        use_prior = prior is not None and bool(s.prior_weight_xy or s.prior_weight_theta)
+        wxy, wth = (s.prior_weight_xy, s.prior_weight_theta) if weights is None else weights
+        use_prior = prior is not None and bool(wxy or wth)
         prior_x, prior_y, prior_th = prior if prior is not None else guess
-        w = np.array([s.prior_weight_xy, s.prior_weight_xy, s.prior_weight_theta]) * n
+        w = np.array([wxy, wxy, wth]) * n
         if s.search_deg > 0:
             th = self._search_heading(grid, pts, (x, y, th), levels - 1)
         passes = [(lv, s.iterations[levels - 1 - lv], _sample) for lv in range(levels - 1, -1, -1)]
