@@ -21,11 +21,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from services.mapping.grid import OccupancyGrid
+
+class MatchField(Protocol):
+    """What the matcher reads of a map: an :class:`~services.mapping.grid.OccupancyGrid`,
+    or a finished submap's frozen copy of its matching pyramid."""
+
+    levels: int
+    pyramid: list[Any]
+    resolution: float
+    origin: tuple[float, float]
+
 
 Array = np.ndarray[Any, Any]
 _DIAG = np.diag_indices(3)
@@ -164,7 +173,7 @@ class ScanMatcher:
 
     def match(
         self,
-        grid: OccupancyGrid,
+        grid: MatchField,
         points: Array,
         guess: tuple[float, float, float],
         *,
@@ -261,7 +270,7 @@ class ScanMatcher:
         return Match(x, y, th, score, total, hessian)
 
     def _search_heading(
-        self, grid: OccupancyGrid, pts: Array, guess: tuple[float, float, float], level: int
+        self, grid: MatchField, pts: Array, guess: tuple[float, float, float], level: int
     ) -> float:
         """Best heading within +-search_deg of the guess on the coarsest level.
 

@@ -1,0 +1,369 @@
+"""Pose-graph SLAM under the mapper: keyframes, submaps, loop closures, optimised by GTSAM.
+
+The front end is the mapper of ``mapper.py`` made local: every scan is matched (the same
+Gauss-Newton matcher on Toda's lateral-inhibited endpoint field) to the older of two active
+submaps, each a grid in the frame of its first keyframe, so a submap is rigid and moves with
+that keyframe when the graph is optimised (as in Cartographer). A scan that is
+``keyframe_m`` / ``keyframe_deg`` from the last keyframe becomes a node of the graph, joined
+to the previous one by two edges: the matched motion, and, when there is odometry, the
+wheels' motion with a covariance that grows with the distance driven (so odometry
+constrains the graph, not only seeds the match).
+
+Loop closures: every ``loop_every`` keyframes, the finished submaps near the robot are
+searched for the newest keyframe's scan: a correlative search (every heading and offset
+in a window, scored on the coarsest, max-pooled level of the field), the best candidates
+refined on the finest level, and the best accepted only above ``loop_min_score``. A closure
+is an edge from the submap's first keyframe to the new one under a Cauchy kernel, so one
+false closure cannot fold the map. GTSAM's iSAM2 (Kaess et al. 2012) updates the graph
+incrementally; every scan's pose is kept relative to its keyframe and so follows it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from services.history import Thinned
+from services.mapping.grid import GridSettings, OccupancyGrid
+from services.mapping.mapper import Pose, Scan, compose, relative
+from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
+
+Array = np.ndarray[Any, Any]
+
+
+@dataclass(frozen=True)
+class SlamSettings:
+    keyframe_m: float = 0.2
+    keyframe_deg: float = 5.0
+    #: Keyframes per submap; a new submap starts halfway through the last one.
+    submap_keyframes: int = 40
+    #: Scan-match edge between keyframes, sigmas (metres, degrees).
+    match_sigma: tuple[float, float] = (0.02, 0.5)
+    #: Odometry edge sigmas: floor plus a fraction of the distance driven (m, m/m, deg, deg/m).
+    odometry_sigma: tuple[float, float, float, float] = (0.02, 0.1, 1.0, 5.0)
+    loop_every: int = 3
+    #: The nearest this many finished submaps are searched.
+    loop_candidates: int = 2
+    #: Finished submaps whose keyframes came within this of the robot are searched.
+    loop_radius_m: float = 6.0
+    loop_window_m: float = 1.5
+    loop_window_deg: float = 15.0
+    loop_step_deg: float = 1.0
+    #: A closure is accepted when its score reaches this share of the score the keyframe
+    #: had against its own submap (scores depend on the sensor's noise), and at least
+    #: ``loop_min_score``.
+    loop_score_share: float = 0.9
+    loop_min_score: float = 0.3
+    #: Loop edge sigmas (m, deg) and the Cauchy kernel's scale (whitened units).
+    loop_sigma: tuple[float, float] = (0.05, 1.0)
+    loop_kernel: float = 1.0
+
+
+@dataclass
+class FrozenField:
+    """A finished submap's matching pyramid, cropped to what it saw, in float16: the grid's
+    other layers (evidence, the inhibited map, the endpoint counts) are no longer needed, and
+    a SICK's 40 m beams make a submap's grid tens of megabytes."""
+
+    levels: int
+    pyramid: list[Array]
+    resolution: float
+    origin: tuple[float, float]
+
+    @classmethod
+    def of(cls, grid: OccupancyGrid) -> FrozenField:
+        step = 1 << (grid.levels - 1)
+        rows, cols = np.nonzero(grid.pyramid[0])
+        if not len(rows):
+            return cls(grid.levels, [p.astype(np.float16) for p in grid.pyramid],
+                       grid.resolution, grid.origin)  # fmt: skip
+        # Crop on whole coarsest cells, one of margin, so every level stays aligned.
+        r0 = max(0, (int(rows.min()) // step - 1) * step)
+        c0 = max(0, (int(cols.min()) // step - 1) * step)
+        r1 = (int(rows.max()) // step + 2) * step
+        c1 = (int(cols.max()) // step + 2) * step
+        pyramid = [
+            np.ascontiguousarray(p[r0 >> k : r1 >> k, c0 >> k : c1 >> k], dtype=np.float16)
+            for k, p in enumerate(grid.pyramid)
+        ]
+        origin = (grid.origin[0] + c0 * grid.resolution, grid.origin[1] + r0 * grid.resolution)
+        return cls(grid.levels, pyramid, grid.resolution, origin)
+
+
+@dataclass
+class Submap:
+    anchor: int  # the keyframe whose frame the grid is in
+    grid: OccupancyGrid | FrozenField
+    keyframes: list[int] = field(default_factory=list)
+
+
+@dataclass
+class SlamStats:
+    scans: int = 0
+    keyframes: int = 0
+    loops_accepted: int = 0
+    loops_rejected: int = 0
+    seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
+
+
+class SlamMapper:
+    """``add`` one scan at a time (with the odometry increment since the last, if any)."""
+
+    def __init__(
+        self,
+        grid: GridSettings | None = None,
+        match: MatchSettings | None = None,
+        settings: SlamSettings | None = None,
+        *,
+        start: Pose = (0.0, 0.0, 0.0),
+        sensor_offset: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        self.grid_settings = grid or GridSettings()
+        self.settings = settings or SlamSettings()
+        self.matcher = ScanMatcher(match)
+        self.refiner = ScanMatcher(
+            MatchSettings(search_deg=0.0, iterations=(2, 3, 8))
+            if match is None
+            else match.__class__(**{**match.__dict__, "search_deg": 0.0})
+        )
+        self.sensor_offset = sensor_offset
+        self.pose: Pose = start
+        self.velocity: Pose = (0.0, 0.0, 0.0)
+        self.stats = SlamStats()
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        self.estimates: list[Pose] = []
+        #: Keyframe scans (base-frame points and ranges), for submaps and the final map.
+        self.keyframe_points: list[tuple[Array, Array]] = []
+        self.submaps: list[Submap] = []
+        #: Per scan: time, its keyframe and its pose in that keyframe's frame.
+        self.scan_poses: list[tuple[float, int, Pose]] = []
+        self._odometry_since: Pose = (0.0, 0.0, 0.0)
+        self._first = True
+        #: The last scan's score against its submap, and each keyframe's.
+        self._score = 0.0
+        self.keyframe_scores: list[float] = []
+
+    # ------------------------------------------------------------------ front end
+
+    def points(self, scan: Scan) -> tuple[Array, Array]:
+        ok = scan.valid()
+        r, a = scan.ranges_m[ok], scan.angles_rad[ok]
+        ox, oy = self.sensor_offset
+        return np.stack([ox + r * np.cos(a), oy + r * np.sin(a)], axis=-1), r
+
+    def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
+        started = time.perf_counter()
+        pts, ranges = self.points(scan)
+        if odometry is not None:
+            self._odometry_since = compose(self._odometry_since, odometry)
+        if self._first:
+            self._first = False
+            self._new_keyframe(pts, ranges, self.pose, odometry_edge=False)
+        else:
+            guess = compose(self.pose, self.velocity if odometry is None else odometry)
+            pose = guess
+            submap = self._matching_submap()
+            if len(pts) >= 10 and submap is not None:
+                anchor = self.estimates[submap.anchor]
+                local = self.matcher.match(submap.grid, pts, relative(anchor, guess))
+                pose = compose(anchor, local.pose)
+                self._score = local.score
+            self.velocity = relative(self.pose, pose)
+            self.pose = pose
+            kf = len(self.estimates) - 1
+            moved = relative(self.estimates[kf], pose)
+            if (
+                math.hypot(moved[0], moved[1]) >= self.settings.keyframe_m
+                or abs(math.degrees(moved[2])) >= self.settings.keyframe_deg
+            ):
+                self._new_keyframe(pts, ranges, pose, odometry_edge=odometry is not None)
+        kf = len(self.estimates) - 1
+        self.scan_poses.append((scan.time_s, kf, relative(self.estimates[kf], self.pose)))
+        self.stats.scans += 1
+        self.stats.seconds.append(time.perf_counter() - started)
+        return self.pose
+
+    def _matching_submap(self) -> Submap | None:
+        active = self.submaps[-2:]
+        return active[0] if active else None
+
+    # ------------------------------------------------------------------ graph
+
+    def _new_keyframe(self, pts: Array, ranges: Array, pose: Pose, *, odometry_edge: bool) -> None:
+        st = self.settings
+        k = len(self.estimates)
+        new = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(k, gtsam.Pose2(*pose))
+        if k == 0:
+            prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))
+            new.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*pose), prior))
+        else:
+            previous = self.estimates[k - 1]
+            sm, sdeg = st.match_sigma
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sm, sm, math.radians(sdeg)]))
+            new.add(
+                gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*relative(previous, pose)), noise)
+            )
+            if odometry_edge:
+                odo = self._odometry_since
+                d = math.hypot(odo[0], odo[1])
+                a0, a1, r0, r1 = st.odometry_sigma
+                s_xy = a0 + a1 * d
+                s_th = math.radians(r0 + r1 * d) + 0.1 * abs(odo[2])
+                noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th]))
+                new.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*odo), noise))
+        self._odometry_since = (0.0, 0.0, 0.0)
+        self.isam.update(new, values)
+        self.graph.push_back(new)
+        self.estimates.append(pose)
+        self.estimates[k] = self._estimate(k)
+        self.keyframe_points.append((pts, ranges))
+        self.keyframe_scores.append(self._score)
+        self.stats.keyframes += 1
+        # Submaps: a new one every half submap; each keyframe goes into the two newest.
+        if not self.submaps or len(self.submaps[-1].keyframes) >= st.submap_keyframes // 2:
+            self.submaps.append(Submap(k, OccupancyGrid(self.grid_settings)))
+        for submap in self.submaps[-3:]:
+            if len(submap.keyframes) < st.submap_keyframes:
+                self._insert(submap, k)
+            elif isinstance(submap.grid, OccupancyGrid):
+                submap.grid = FrozenField.of(submap.grid)
+        if k % st.loop_every == 0 and k > 0:
+            self._close_loops(k)
+        self.pose = self.estimates[k]
+
+    def _estimate(self, k: int) -> Pose:
+        p = self.isam.calculateEstimatePose2(k)
+        return (p.x(), p.y(), p.theta())
+
+    def _insert(self, submap: Submap, k: int) -> None:
+        assert isinstance(submap.grid, OccupancyGrid)  # only unfinished submaps grow
+        pts, ranges = self.keyframe_points[k]
+        local = relative(self.estimates[submap.anchor], self.estimates[k])
+        _insert_points(submap.grid, pts, ranges, local, self.sensor_offset)
+        submap.keyframes.append(k)
+
+    # ------------------------------------------------------------------ loop closure
+
+    def _close_loops(self, k: int) -> None:
+        st = self.settings
+        here = self.estimates[k]
+        pts, _ = self.keyframe_points[k]
+        if len(pts) < 20:
+            return
+        candidates = []
+        for submap in self.submaps[:-2]:
+            if len(submap.keyframes) < st.submap_keyframes:
+                continue
+            if k - submap.keyframes[-1] < st.submap_keyframes:
+                continue  # still the robot's recent past: the front end's edges cover it
+            xy = np.array([self.estimates[j][:2] for j in submap.keyframes])
+            near = float(np.min(np.hypot(xy[:, 0] - here[0], xy[:, 1] - here[1])))
+            if near <= st.loop_radius_m:
+                candidates.append((near, submap))
+        candidates.sort(key=lambda c: c[0])
+        added = False
+        for _, submap in candidates[: st.loop_candidates]:
+            anchor = self.estimates[submap.anchor]
+            found = self._search(submap.grid, pts, relative(anchor, here), self.keyframe_scores[k])
+            if found is None:
+                self.stats.loops_rejected += 1
+                continue
+            sm, sdeg = st.loop_sigma
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(st.loop_kernel),
+                gtsam.noiseModel.Diagonal.Sigmas(np.array([sm, sm, math.radians(sdeg)])),
+            )
+            factor = gtsam.BetweenFactorPose2(submap.anchor, k, gtsam.Pose2(*found), noise)
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(factor)
+            self.isam.update(graph, gtsam.Values())
+            self.graph.push_back(graph)
+            self.stats.loops_accepted += 1
+            added = True
+        if added:
+            for _ in range(3):
+                self.isam.update()
+            result = self.isam.calculateEstimate()
+            self.estimates = [
+                (p.x(), p.y(), p.theta())
+                for p in (result.atPose2(j) for j in range(len(self.estimates)))
+            ]
+
+    def _search(
+        self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0
+    ) -> Pose | None:
+        """Correlative search for ``pts`` around ``guess`` (submap frame), refined; the pose
+        if it scores ``loop_score_share`` of ``own_score`` and at least ``loop_min_score``."""
+        st = self.settings
+        level = grid.levels - 1
+        cell = grid.resolution * (1 << level)
+        field_ = grid.pyramid[level]
+        sub = pts[:: max(1, len(pts) // 120)]
+        n = int(st.loop_window_m / cell)
+        offsets = np.arange(-n, n + 1) * cell
+        ox, oy = np.meshgrid(offsets, offsets)
+        ox, oy = ox.ravel(), oy.ravel()
+        best: list[tuple[float, Pose]] = []
+        rows, cols = field_.shape
+        headings = np.radians(
+            np.arange(-st.loop_window_deg, st.loop_window_deg + 1e-9, st.loop_step_deg)
+        )
+        for dth in headings:
+            th = guess[2] + dth
+            c, s = math.cos(th), math.sin(th)
+            wx = c * sub[:, 0] - s * sub[:, 1] + guess[0]
+            wy = s * sub[:, 0] + c * sub[:, 1] + guess[1]
+            # Nearest cell of the max-pooled level: one lookup per beam and offset.
+            u = np.floor((wx[None, :] + ox[:, None] - grid.origin[0]) / cell).astype(np.intp)
+            v = np.floor((wy[None, :] + oy[:, None] - grid.origin[1]) / cell).astype(np.intp)
+            np.clip(u, 0, cols - 1, out=u)
+            np.clip(v, 0, rows - 1, out=v)
+            scores = field_[v, u].mean(axis=1)
+            i = int(np.argmax(scores))
+            best.append((float(scores[i]), (guess[0] + ox[i], guess[1] + oy[i], th)))
+        best.sort(key=lambda b: -b[0])
+        winner: tuple[float, Pose] | None = None
+        for _, candidate in best[:3]:
+            refined = self.refiner.match(grid, pts, candidate)
+            if winner is None or refined.score > winner[0]:
+                winner = (refined.score, refined.pose)
+        needed = max(st.loop_min_score, st.loop_score_share * own_score)
+        if winner is None or winner[0] < needed:
+            return None
+        return winner[1]
+
+    # ------------------------------------------------------------------ results
+
+    def trajectory(self) -> Array:
+        """(time_s, x, y, yaw) of every scan, on the optimised keyframes."""
+        rows = [(t, *compose(self.estimates[k], rel)) for t, k, rel in self.scan_poses]
+        return np.array(rows, dtype=np.float64).reshape(-1, 4)
+
+    def build_map(self) -> OccupancyGrid:
+        """The whole map from every keyframe at its optimised pose (Eq. 1 in the update)."""
+        grid = OccupancyGrid(self.grid_settings)
+        for k, (pts, ranges) in enumerate(self.keyframe_points):
+            _insert_points(grid, pts, ranges, self.estimates[k], self.sensor_offset)
+        return grid
+
+
+def _insert_points(
+    grid: OccupancyGrid, pts: Array, ranges: Array, pose: Pose, offset: tuple[float, float]
+) -> None:
+    if not len(pts):
+        return
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    world = np.empty_like(pts)
+    world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
+    world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
+    sensor = (x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1])
+    grid.update(sensor, world, ranges)

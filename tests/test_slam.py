@@ -1,0 +1,58 @@
+"""The pose graph's loop-closure search (services/mapping/slam.py) on simulated scans.
+
+Figures on the real logs: bench/slam.py (docs/mapping.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+pytest.importorskip("gtsam")
+
+from bench import drift_worlds
+from robot.sim.scanner import SimScanner, urg_angles
+from services.mapping.grid import OccupancyGrid
+from services.mapping.mapper import Scan, compose, relative
+from services.mapping.slam import SlamMapper, _insert_points
+
+
+def scan_at(index: int, pose: tuple[float, float, float], seed: int = 0) -> Scan:
+    _, world = drift_worlds.draw(index, 0)
+    scanner = SimScanner(world, pose, 0.8, seed=seed)
+    return Scan(scanner.scan_mm(0.0) / 1000.0, urg_angles(), 0.0)
+
+
+def submap_of(index: int, pose: tuple[float, float, float]) -> tuple[SlamMapper, OccupancyGrid]:
+    slam = SlamMapper()
+    grid = OccupancyGrid(slam.grid_settings)
+    for k in range(10):
+        pts, ranges = slam.points(scan_at(index, pose, seed=k))
+        _insert_points(grid, pts, ranges, (0.0, 0.0, 0.0), slam.sensor_offset)
+    return slam, grid
+
+
+def test_a_revisit_off_by_most_of_the_window_is_found_to_the_centimetre() -> None:
+    drawn, _ = drift_worlds.draw(3, 0)  # the cluttered room
+    slam, grid = submap_of(3, drawn.pose)
+    # The robot is back 30 cm and 5 degrees from where it mapped (its truth, in the submap's
+    # frame), but its drifted estimate says another 0.9 m and 9 degrees off.
+    truth_local = (0.3, -0.1, math.radians(5.0))
+    truth = compose(drawn.pose, truth_local)
+    pts, _ = slam.points(scan_at(3, truth, seed=99))
+    guess = compose(truth_local, (0.6, -0.7, math.radians(-9.0)))
+    own = slam.refiner.match(grid, pts, truth_local).score  # as the front end scored it
+    found = slam._search(grid, pts, guess, own)
+    assert found is not None
+    error = relative(truth_local, found)
+    assert math.hypot(error[0], error[1]) < 0.02 and abs(math.degrees(error[2])) < 0.3, error
+
+
+def test_a_scan_of_another_place_is_not_a_loop() -> None:
+    drawn, _ = drift_worlds.draw(3, 0)
+    slam, grid = submap_of(3, drawn.pose)
+    other, _ = drift_worlds.draw(1, 0)  # a corridor, not this room
+    pts, _ = slam.points(scan_at(1, other.pose))
+    own = slam.refiner.match(grid, pts, (0.0, 0.0, 0.0)).score
+    assert slam._search(grid, pts, (0.0, 0.0, 0.0), 0.5) is None, own
