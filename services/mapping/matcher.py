@@ -179,9 +179,22 @@ class ScanMatcher:
         *,
         prior: tuple[float, float, float] | None = None,
         weights: tuple[float, float] | None = None,
+        search: bool = True,
     ) -> Match:
         """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit,
         pulled toward ``prior`` with ``weights`` (per m^2, per rad^2; default: the settings')."""
+        if search and self.settings.search_deg > 0:
+            levels = min(grid.levels, len(self.settings.iterations))
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+            heading = self._search_heading(grid, pts, guess, levels - 1)
+            kept = self.match(grid, pts, guess, prior=prior, weights=weights, search=False)
+            if heading == guess[2]:
+                return kept
+            # The coarse level's best heading must also fit better on the finest level than
+            # the guess refined as it is: a jump the scan does not support is not taken.
+            turned = (guess[0], guess[1], heading)
+            other = self.match(grid, pts, turned, prior=prior, weights=weights, search=False)
+            return other if other.score > kept.score else kept
         s = self.settings
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         x, y, th = guess
@@ -195,8 +208,6 @@ class ScanMatcher:
         use_prior = prior is not None and bool(wxy or wth)
         prior_x, prior_y, prior_th = prior if prior is not None else guess
         w = np.array([wxy, wxy, wth]) * n
-        if s.search_deg > 0:
-            th = self._search_heading(grid, pts, (x, y, th), levels - 1)
         passes = [(lv, s.iterations[levels - 1 - lv], _sample) for lv in range(levels - 1, -1, -1)]
         if s.bicubic_iterations:
             passes.append((0, s.bicubic_iterations, _sample_bicubic))
