@@ -14,8 +14,8 @@ pytest.importorskip("gtsam")
 from bench import drift_worlds
 from robot.sim.scanner import SimScanner, urg_angles
 from services.mapping.grid import OccupancyGrid
-from services.mapping.mapper import Scan, compose, relative
-from services.mapping.slam import SlamMapper, _insert_points
+from services.mapping.mapper import Scan, compose, insert_scan, relative
+from services.mapping.slam import SlamMapper
 
 
 def scan_at(index: int, pose: tuple[float, float, float], seed: int = 0) -> Scan:
@@ -29,7 +29,7 @@ def submap_of(index: int, pose: tuple[float, float, float]) -> tuple[SlamMapper,
     grid = OccupancyGrid(slam.grid_settings)
     for k in range(10):
         pts, ranges = slam.points(scan_at(index, pose, seed=k))
-        _insert_points(grid, pts, ranges, (0.0, 0.0, 0.0), slam.sensor_offset)
+        insert_scan(grid, pts, ranges, (0.0, 0.0, 0.0), slam.sensor_offset)
     return slam, grid
 
 

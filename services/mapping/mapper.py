@@ -79,17 +79,14 @@ class MapperStats:
 class StillSettings:
     """How a robot standing still is mapped, so that its pose cannot creep.
 
-    Adding every scan to the map at its matched pose is a feedback loop: each match's small
-    bias (occlusion edges, grazing walls, the grid's cells) is written into the map, the next
-    scan is matched against it, and a static pose walks (Toda's experiments measure that
-    loop). Two rules break it (docs/mapping.md has the figures):
+    Adding every scan at its matched pose feeds each match's small bias back into the map
+    that the next scan is matched against, and a static pose walks (Toda's experiments
+    measure that loop). Two rules break it (docs/mapping.md has the figures):
 
     * **Keyframes.** While the matched pose stays within ``still_m`` / ``still_deg`` of the
       last keyframe, a scan goes into the map at the keyframe's pose (it sharpens the map;
-      no match's error reaches it); beyond, it goes in at its own pose as a new keyframe.
-      (Keyframes 5 cm / 1 deg apart, as GMapping or Cartographer insert, with the scans in
-      between left out, made the moving robot's live URG map worse: 2.7 cm / 0.71 deg mean
-      final error over six seeds against 2.4 cm / 0.47 deg.)
+      no match's error reaches it); beyond, it goes in at its own pose as a new keyframe
+      (sparser keyframes, as GMapping inserts, made the moving robot's map worse).
     * **Hold.** A scan within the sensor's noise of the scan ``window_s`` earlier (fewer than
       ``changed_fraction`` of the returns seen in both differ by more than three sigma,
       sigma = max(``noise_m``, ``noise_fraction`` x range)) was taken standing still; the
@@ -97,8 +94,7 @@ class StillSettings:
       wheels' summed motion stays within the still limits. Standing, the prediction is no
       motion, each match is pulled toward it (``hold_weight_*``, per m^2 and rad^2 per beam:
       40 and 160 squared), and the pose is the average of the last ``average_scans``
-      matches. A moving robot changes its scans, so the hold lets go at once; a person
-      walking past a standing robot in a sparse hall changes about a fifth of them.
+      matches. A person walking past in a sparse hall changes about a fifth of the returns.
     """
 
     still_m: float = 0.01
@@ -152,7 +148,6 @@ class Mapper:
         #: the scan a standing robot is compared with.
         self._recent: deque[tuple[float, Array]] = deque(maxlen=32)
         self._reference: Array | None = None
-        self._candidate: Array | None = None
         self._standing_scans = 0
         self._odometry_standing: Pose = (0.0, 0.0, 0.0)
         #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
@@ -162,19 +157,13 @@ class Mapper:
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
         """Valid beams as (N, 2) points in the base frame, and their ranges."""
-        ok = scan.valid()
-        r = scan.ranges_m[ok]
-        a = scan.angles_rad[ok]
-        pts = np.stack(
-            [self.sensor_offset[0] + r * np.cos(a), self.sensor_offset[1] + r * np.sin(a)], axis=-1
-        )
-        return pts, r
+        return base_points(scan, self.sensor_offset)
 
     def add(self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True) -> Pose:
         """Localise ``scan`` (given the odometry increment since the last scan), then map it
         (unless ``insert`` is False: matched only)."""
         pts, ranges = self.points(scan)
-        unchanged = self._unchanged(scan)
+        unchanged, reference = self._unchanged(scan)
         wheels_still = True
         if odometry is not None:
             # With odometry, standing also needs the wheels' motion since the robot stopped
@@ -182,9 +171,10 @@ class Mapper:
             moved = compose(self._odometry_standing, odometry) if self.standing else odometry
             wheels_still = self._within(moved, self.still.still_m, self.still.still_deg)
             self._odometry_standing = moved if wheels_still else (0.0, 0.0, 0.0)
-        return self.add_points(
-            pts, ranges, odometry, scan.time_s, insert=insert, still=unchanged and wheels_still
-        )
+        still = unchanged and wheels_still
+        # A robot that stands is compared with the scan it stopped at until it moves.
+        self._reference = reference if still else None
+        return self.add_points(pts, ranges, odometry, scan.time_s, insert=insert, still=still)
 
     @staticmethod
     def _within(motion: Pose, metres: float, degrees: float) -> bool:
@@ -192,9 +182,10 @@ class Mapper:
             math.hypot(motion[0], motion[1]) <= metres and abs(math.degrees(motion[2])) <= degrees
         )
 
-    def _unchanged(self, scan: Scan) -> bool:
+    def _unchanged(self, scan: Scan) -> tuple[bool, Array | None]:
         """Whether ``scan`` differs by no more than the sensor's noise from the scan taken
-        ``window_s`` before it (standing: from the scan the robot stopped at)."""
+        ``window_s`` before it (standing: from the scan the robot stopped at), and that
+        scan's ranges."""
         st = self.still
         recent = self._recent
         reference = self._reference
@@ -203,19 +194,18 @@ class Mapper:
             # The first second, or no timestamps: the oldest scan kept (up to 32 back).
             reference = older[-1] if older else recent[0][1] if recent else None
         recent.append((scan.time_s, scan.ranges_m))
-        self._candidate = reference
         if reference is None or reference.shape != scan.ranges_m.shape:
-            return False
+            return False, reference
         if st.changed_fraction <= 0.0:
-            return False
+            return False, reference
         now = scan.ranges_m
         both = scan.valid() & np.isfinite(reference) & (reference >= scan.min_range_m)
         both &= reference <= scan.max_range_m
         if int(both.sum()) < 10:
-            return False
+            return False, reference
         sigma = np.maximum(st.noise_m, st.noise_fraction * now[both])
         changed = np.abs(now[both] - reference[both]) > 3.0 * sigma
-        return float(changed.mean()) < st.changed_fraction
+        return float(changed.mean()) < st.changed_fraction, reference
 
     def add_points(
         self,
@@ -247,15 +237,12 @@ class Mapper:
             if still:
                 # Standing: the pose is the average of the matches since the robot stopped
                 # (the last ``average_scans`` of them), not the last one.
-                if not self.standing:
-                    self._reference = self._candidate
                 self._standing_scans = min(self._standing_scans + 1, self.still.average_scans)
                 k = self._standing_scans + 1
                 self.pose = compose(self.pose, (moved[0] / k, moved[1] / k, moved[2] / k))
                 self.velocity = (0.0, 0.0, 0.0)
             else:
                 self._standing_scans = 0
-                self._reference = None
                 self.pose = result.pose
                 # The prediction's velocity is smoothed: raw, a sensor's jitter would be
                 # predicted back doubled (the last error again, plus its difference).
@@ -286,14 +273,31 @@ class Mapper:
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
         """Add base-frame points to the map at ``pose`` (default: the current pose)."""
-        x, y, th = self.pose if pose is None else pose
-        c, s = math.cos(th), math.sin(th)
-        world = np.empty_like(pts)
-        world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
-        world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
-        ox, oy = self.sensor_offset
-        sensor = (x + c * ox - s * oy, y + s * ox + c * oy)
-        self.grid.update(sensor, world, ranges)
+        insert_scan(self.grid, pts, ranges, self.pose if pose is None else pose, self.sensor_offset)
+
+
+def base_points(scan: Scan, sensor_offset: tuple[float, float]) -> tuple[Array, Array]:
+    """A scan's valid beams as (N, 2) points in the base frame (the lidar ``sensor_offset``
+    ahead and to the left of the base, metres), and their ranges."""
+    ok = scan.valid()
+    r = scan.ranges_m[ok]
+    a = scan.angles_rad[ok]
+    pts = np.stack([sensor_offset[0] + r * np.cos(a), sensor_offset[1] + r * np.sin(a)], axis=-1)
+    return pts, r
+
+
+def insert_scan(
+    grid: OccupancyGrid, pts: Array, ranges: Array, pose: Pose, sensor_offset: tuple[float, float]
+) -> None:
+    """Add base-frame points (and their ranges) to ``grid`` with the base at ``pose``."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    world = np.empty_like(pts)
+    world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
+    world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
+    ox, oy = sensor_offset
+    sensor = (x + c * ox - s * oy, y + s * ox + c * oy)
+    grid.update(sensor, world, ranges)
 
 
 #: Matching on the robot, where the odometry + compass pose is the first guess and within a

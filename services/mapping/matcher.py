@@ -179,24 +179,32 @@ class ScanMatcher:
         *,
         prior: tuple[float, float, float] | None = None,
         weights: tuple[float, float] | None = None,
-        search: bool = True,
     ) -> Match:
         """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit,
         pulled toward ``prior`` with ``weights`` (per m^2, per rad^2; default: the settings')."""
-        if search and self.settings.search_deg > 0:
-            levels = min(grid.levels, len(self.settings.iterations))
-            pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-            heading = self._search_heading(grid, pts, guess, levels - 1)
-            kept = self.match(grid, pts, guess, prior=prior, weights=weights, search=False)
-            if heading == guess[2]:
-                return kept
-            # The coarse level's best heading must also fit better on the finest level than
-            # the guess refined as it is: a jump the scan does not support is not taken.
-            turned = (guess[0], guess[1], heading)
-            other = self.match(grid, pts, turned, prior=prior, weights=weights, search=False)
-            return other if other.score > kept.score else kept
-        s = self.settings
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        kept = self._refine(grid, pts, guess, prior, weights)
+        if self.settings.search_deg <= 0:
+            return kept
+        levels = min(grid.levels, len(self.settings.iterations))
+        heading = self._search_heading(grid, pts, guess, levels - 1)
+        if heading == guess[2]:
+            return kept
+        # The coarse level's best heading must also fit better on the finest level than the
+        # guess refined as it is: a jump the scan does not support is not taken.
+        other = self._refine(grid, pts, (guess[0], guess[1], heading), prior, weights)
+        return other if other.score > kept.score else kept
+
+    def _refine(
+        self,
+        grid: MatchField,
+        pts: Array,
+        guess: tuple[float, float, float],
+        prior: tuple[float, float, float] | None,
+        weights: tuple[float, float] | None,
+    ) -> Match:
+        """Gauss-Newton from ``guess``, coarse to fine, with no heading search."""
+        s = self.settings
         x, y, th = guess
         n = max(1, len(pts))
         levels = min(grid.levels, len(s.iterations))

@@ -20,6 +20,7 @@ incrementally; every scan's pose is kept relative to its keyframe and so follows
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ import numpy as np
 
 from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.mapper import Pose, Scan, compose, relative
+from services.mapping.mapper import Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
 
 Array = np.ndarray[Any, Any]
@@ -129,13 +130,12 @@ class SlamMapper:
         self.refiner = ScanMatcher(
             MatchSettings(search_deg=0.0, iterations=(2, 3, 8))
             if match is None
-            else match.__class__(**{**match.__dict__, "search_deg": 0.0})
+            else dataclasses.replace(match, search_deg=0.0)
         )
         self.sensor_offset = sensor_offset
         self.pose: Pose = start
         self.velocity: Pose = (0.0, 0.0, 0.0)
         self.stats = SlamStats()
-        self.graph = gtsam.NonlinearFactorGraph()
         self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
         self.estimates: list[Pose] = []
         #: Keyframe scans (base-frame points and ranges), for submaps and the final map.
@@ -152,10 +152,7 @@ class SlamMapper:
     # ------------------------------------------------------------------ front end
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
-        ok = scan.valid()
-        r, a = scan.ranges_m[ok], scan.angles_rad[ok]
-        ox, oy = self.sensor_offset
-        return np.stack([ox + r * np.cos(a), oy + r * np.sin(a)], axis=-1), r
+        return base_points(scan, self.sensor_offset)
 
     def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
         started = time.perf_counter()
@@ -221,7 +218,6 @@ class SlamMapper:
                 new.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*odo), noise))
         self._odometry_since = (0.0, 0.0, 0.0)
         self.isam.update(new, values)
-        self.graph.push_back(new)
         self.estimates.append(pose)
         self.estimates[k] = self._estimate(k)
         self.keyframe_points.append((pts, ranges))
@@ -247,7 +243,7 @@ class SlamMapper:
         assert isinstance(submap.grid, OccupancyGrid)  # only unfinished submaps grow
         pts, ranges = self.keyframe_points[k]
         local = relative(self.estimates[submap.anchor], self.estimates[k])
-        _insert_points(submap.grid, pts, ranges, local, self.sensor_offset)
+        insert_scan(submap.grid, pts, ranges, local, self.sensor_offset)
         submap.keyframes.append(k)
 
     # ------------------------------------------------------------------ loop closure
@@ -285,7 +281,6 @@ class SlamMapper:
             graph = gtsam.NonlinearFactorGraph()
             graph.add(factor)
             self.isam.update(graph, gtsam.Values())
-            self.graph.push_back(graph)
             self.stats.loops_accepted += 1
             added = True
         if added:
@@ -351,19 +346,5 @@ class SlamMapper:
         """The whole map from every keyframe at its optimised pose (Eq. 1 in the update)."""
         grid = OccupancyGrid(self.grid_settings)
         for k, (pts, ranges) in enumerate(self.keyframe_points):
-            _insert_points(grid, pts, ranges, self.estimates[k], self.sensor_offset)
+            insert_scan(grid, pts, ranges, self.estimates[k], self.sensor_offset)
         return grid
-
-
-def _insert_points(
-    grid: OccupancyGrid, pts: Array, ranges: Array, pose: Pose, offset: tuple[float, float]
-) -> None:
-    if not len(pts):
-        return
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    world = np.empty_like(pts)
-    world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
-    world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
-    sensor = (x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1])
-    grid.update(sensor, world, ranges)
