@@ -39,7 +39,8 @@ from bench.drift import SCANS_PER_S, make_mapper
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.world import Trunk, Walker, Wall, World, box
 from services.mapping.grid import GridSettings
-from services.mapping.mapper import RobotScanMapper, Scan
+from services.mapping.mapper import Scan
+from services.mapping.onboard import RobotScanMapper
 
 ENTRY_POINTS = ("map", "live")
 KINDS = ("room", "corridor", "hall", "clutter")

@@ -30,7 +30,8 @@ from robot.config import Config, ConfigError, load_config
 from robot.outputs import write_files
 from robot.wiring import head_geometry, range_filter
 from services.geo import GeoAnchor
-from services.mapping.mapper import RobotScanMapper, Scan, StationMapper
+from services.mapping.mapper import Scan
+from services.mapping.onboard import RobotScanMapper, StationMapper
 from services.messages import FailureKind, StepFailure, SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.recording import NotARecording, read_recording

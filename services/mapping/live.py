@@ -20,7 +20,8 @@ from drivers.errors import SensorError
 from drivers.urg import Urg04lx
 from services.mapping.files import occupancy_percent
 from services.mapping.grid import OccupancyGrid
-from services.mapping.mapper import Mapper, Pose, RobotScanMapper, Scan, StationMapper
+from services.mapping.mapper import Mapper, Pose, Scan
+from services.mapping.onboard import RobotScanMapper, StationMapper
 from services.messages import SweepPoint
 from services.pose import PoseService
 from services.recording import NullRecorder, RawRecorder

@@ -44,10 +44,14 @@ _DIAG = np.diag_indices(3)
 class MatchSettings:
     """Iterations per pyramid level (coarsest first) and the convergence limits."""
 
-    iterations: tuple[int, ...] = (2, 3, 6)
-    #: Stop a level when a step moves less than this (metres) and this (radians).
-    tolerance_m: float = 1e-4
-    tolerance_rad: float = 2e-5
+    iterations: tuple[int, ...] = (3, 4, 12)
+    #: Stop a level when a step moves less than this (metres) and this (radians). Tight,
+    #: so a match converges to its minimum rather than stopping near it: stopping at 0.1 mm
+    #: left each pose a different 0.1 mm short, which the map carried on, and fr079's
+    #: benchmark error spread from 0.040 to 0.090 m between starts a nanometre apart
+    #: (bench/chaos.py; 0.0402-0.0405 m now, for 0.7 ms more per scan).
+    tolerance_m: float = 1e-6
+    tolerance_rad: float = 2e-7
     #: Largest rotation one iteration may take (Hector clamps to 0.2 rad).
     max_step_rad: float = 0.2
     #: Prior weights (dimensionless cost per m^2 and per rad^2, scaled by beam count).
@@ -179,15 +183,22 @@ class ScanMatcher:
         *,
         prior: tuple[float, float, float] | None = None,
         weights: tuple[float, float] | None = None,
+        search_deg: float | None = None,
     ) -> Match:
         """Refine ``guess`` (x, y, theta) so ``points`` ((N, 2) metres, sensor frame) fit,
-        pulled toward ``prior`` with ``weights`` (per m^2, per rad^2; default: the settings')."""
+        pulled toward ``prior`` with ``weights`` (per m^2, per rad^2; default: the settings'),
+        after a heading search of +-``search_deg`` (default: the settings')."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         kept = self._refine(grid, pts, guess, prior, weights)
-        if self.settings.search_deg <= 0:
+        width = (
+            self.settings.search_deg
+            if search_deg is None
+            else min(search_deg, self.settings.search_deg)
+        )
+        if width <= 0:
             return kept
         levels = min(grid.levels, len(self.settings.iterations))
-        heading = self._search_heading(grid, pts, guess, levels - 1)
+        heading = self._search_heading(grid, pts, guess, levels - 1, width)
         if heading == guess[2]:
             return kept
         # The coarse level's best heading must also fit better on the finest level than the
@@ -289,16 +300,23 @@ class ScanMatcher:
         return Match(x, y, th, score, total, hessian)
 
     def _search_heading(
-        self, grid: MatchField, pts: Array, guess: tuple[float, float, float], level: int
+        self,
+        grid: MatchField,
+        pts: Array,
+        guess: tuple[float, float, float],
+        level: int,
+        width_deg: float,
     ) -> float:
-        """Best heading within +-search_deg of the guess on the coarsest level.
+        """Best heading within +-``width_deg`` of the guess on the coarsest level, in steps
+        of ``search_step_deg`` (finer for a narrow window: three steps each side at least).
 
         Gauss-Newton's rotational basin is a few degrees; a robot turning on slipping
         wheels (BreezySLAM's exp2 odometry turns twice as far as the map does) needs more.
         """
         s = self.settings
         sub = pts[:: 1 << level]
-        offsets = np.radians(np.arange(-s.search_deg, s.search_deg + 1e-9, s.search_step_deg))
+        step = min(s.search_step_deg, max(0.5, width_deg / 3.0))
+        offsets = np.radians(np.arange(-width_deg, width_deg + 1e-9, step))
         # All candidate headings in one lookup: (headings, beams).
         heads = guess[2] + offsets[:, None]
         c, sn = np.cos(heads), np.sin(heads)

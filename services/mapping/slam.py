@@ -33,6 +33,7 @@ from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.mapper import Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
+from services.mapping.wheels import WheelCalibration, WheelSettings
 
 Array = np.ndarray[Any, Any]
 
@@ -123,8 +124,10 @@ class SlamMapper:
         *,
         start: Pose = (0.0, 0.0, 0.0),
         sensor_offset: tuple[float, float] = (0.0, 0.0),
+        wheels: WheelSettings | None = None,
     ) -> None:
         self.grid_settings = grid or GridSettings()
+        self.wheels = WheelCalibration(wheels)
         self.settings = settings or SlamSettings()
         self.matcher = ScanMatcher(match)
         self.refiner = ScanMatcher(
@@ -157,7 +160,9 @@ class SlamMapper:
     def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
         started = time.perf_counter()
         pts, ranges = self.points(scan)
+        raw = odometry
         if odometry is not None:
+            odometry = self.wheels.correct(odometry)
             self._odometry_since = compose(self._odometry_since, odometry)
         if self._first:
             self._first = False
@@ -168,10 +173,15 @@ class SlamMapper:
             submap = self._matching_submap()
             if len(pts) >= 10 and submap is not None:
                 anchor = self.estimates[submap.anchor]
-                local = self.matcher.match(submap.grid, pts, relative(anchor, guess))
+                search = None if raw is None else self.wheels.search_deg(raw)
+                local = self.matcher.match(
+                    submap.grid, pts, relative(anchor, guess), search_deg=search
+                )
                 pose = compose(anchor, local.pose)
                 self._score = local.score
             self.velocity = relative(self.pose, pose)
+            if raw is not None:
+                self.wheels.learn(raw, self.velocity)
             self.pose = pose
             kf = len(self.estimates) - 1
             moved = relative(self.estimates[kf], pose)
