@@ -138,12 +138,19 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-stream", action="store_true", help="do not start the live stream")
 
     mapper = commands.add_parser(
-        "map", help="map a recorded 2D lidar log: map.pgm + map.yaml, map.png, trajectory.csv"
+        "map",
+        help="map a recorded 2D lidar log: map.pgm + map.yaml, map.png, trajectory.csv, "
+        "summary.json",
     )
     mapper.add_argument("log", help="BreezySLAM .dat or CARMEN .log / .log.gz")
     mapper.add_argument("--out", metavar="DIR", help=_OUT_HELP)
     mapper.add_argument(
         "--no-odometry", action="store_true", help="ignore the log's odometry (scan matching only)"
+    )
+    mapper.add_argument(
+        "--no-loops",
+        action="store_true",
+        help="the scan matcher alone, no pose graph (what 32-bit Pi OS, without GTSAM, runs)",
     )
     mapper.add_argument(
         "--resolution",
@@ -266,6 +273,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 Path(args.log),
                 _out_dir(args),
                 odometry=not args.no_odometry,
+                loops=not args.no_loops,
                 resolution_m=args.resolution,
                 progress=progress_stream(),
             )

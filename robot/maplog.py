@@ -3,10 +3,17 @@
 BreezySLAM ``.dat`` and CARMEN ``.log`` / ``.log.gz`` are read (services/mapping/logs.py).
 Odometry in the log is the first guess of each scan's pose unless ``--no-odometry`` (for
 exp2, whose wheels slip: its odometry turns 79 degrees where the map turns about half).
+
+The mapper is the pose graph (services/mapping/slam.py: the scan matcher's map, loop
+closures, GTSAM) where GTSAM is installed (the ``slam`` extra: 64-bit Linux), else the scan
+matcher alone; ``--no-loops`` asks for the latter. The files: map.pgm + map.yaml, map.png,
+trajectory.csv (the log's own timestamps, the optimised poses) and summary.json.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import math
 import sys
 import time
@@ -15,10 +22,16 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from services.export import atomic_write
 from services.mapping.files import write_map
 from services.mapping.grid import GridSettings
-from services.mapping.logs import detect, read_log
+from services.mapping.logs import LogChecks, checked, detect, read_log
 from services.mapping.mapper import Mapper
+
+
+def graph_available() -> bool:
+    """Whether GTSAM (the ``slam`` extra) is installed: it has no wheel for 32-bit Pi OS."""
+    return importlib.util.find_spec("gtsam") is not None
 
 
 def map_log(
@@ -26,22 +39,36 @@ def map_log(
     out_dir: Path,
     *,
     odometry: bool = True,
+    loops: bool = True,
     resolution_m: float = 0.04,
     field: str = "endpoints",
     progress: TextIO | None = None,
 ) -> dict[str, Any]:
-    """Map ``log`` into ``out_dir``; returns a summary (scans, time per scan, final pose)."""
+    """Map ``log`` into ``out_dir``; returns the summary it writes to summary.json."""
     info = detect(log)
-    scans = list(read_log(log))
+    checks = LogChecks()
+    read = 0
+
+    def counted() -> Any:
+        nonlocal read
+        for logged in read_log(log):
+            read += 1
+            yield logged
+
+    scans = list(checked(counted(), checks))
     if not scans:
-        raise ValueError(f"{log}: no scans in the log")
+        raise ValueError(f"{log}: no scans to map ({read} read, {_skipped(checks)})")
     first = scans[0].reference or (0.0, 0.0, 0.0)
-    mapper = Mapper(
-        GridSettings(resolution_m=resolution_m, field=field),  # type: ignore[arg-type]
-        start=first,
-        sensor_offset=info.sensor_offset,
-    )
+    grid = GridSettings(resolution_m=resolution_m, field=field)  # type: ignore[arg-type]
+    use_graph = loops and graph_available()
+    if use_graph:
+        from services.mapping.slam import SlamMapper
+
+        mapper: Any = SlamMapper(grid, start=first, sensor_offset=info.sensor_offset)
+    else:
+        mapper = Mapper(grid, start=first, sensor_offset=info.sensor_offset)
     shown = 0.0
+    started = time.perf_counter()
     for i, logged in enumerate(scans, 1):
         mapper.add(logged.scan, logged.odometry if odometry else None)
         now = time.monotonic()
@@ -55,18 +82,59 @@ def map_log(
             progress.flush()
     if progress is not None:
         progress.write("\n")
-    written = write_map(out_dir, mapper.grid, mapper.trajectory.rows())
-    seconds = mapper.stats.seconds_array()
-    x, y, th = mapper.pose
-    return {
+    wall = time.perf_counter() - started
+    if use_graph:
+        final_grid = mapper.build_map()
+        trajectory = [tuple(row) for row in mapper.trajectory().tolist()]
+        seconds = mapper.stats.seconds.array()[:, 0]
+        front = mapper.front
+        graph = {
+            "keyframes": mapper.stats.keyframes,
+            "loop_closures_accepted": mapper.stats.loops_accepted,
+            "loop_closures_rejected": mapper.stats.loops_rejected,
+            "map_rebuilds": mapper.stats.rebuilds,
+        }
+    else:
+        final_grid = mapper.grid
+        trajectory = mapper.trajectory.rows()
+        seconds = mapper.stats.seconds_array()
+        front = mapper
+        graph = {}
+    written = write_map(out_dir, final_grid, trajectory)
+    x, y, th = trajectory[-1][1:]
+    summary = {
         "log": str(log),
-        "scans": len(scans),
+        "mapper": "pose graph" if use_graph else "scan matcher",
+        "odometry": odometry,
+        "scans_read": read,
+        "scans_mapped": len(scans),
+        "skipped": {
+            "few_returns": checks.few_returns,
+            "time_backwards": checks.time_backwards,
+            "odometry_jumps_dropped": checks.odometry_jumps,
+        },
+        "odometry_overruled_by_scan": front.stats.overruled,
+        "wheel_scale": front.wheels.scale,
+        **graph,
+        "wall_time_s": wall,
         "ms_per_scan_median": float(np.median(seconds) * 1e3),
         "ms_per_scan_p95": float(np.percentile(seconds, 95) * 1e3),
+        "ms_per_scan_p99": float(np.percentile(seconds, 99) * 1e3),
+        "ms_per_scan_max": float(np.max(seconds) * 1e3),
         "final_pose": [x, y, math.degrees(th)],
-        "grid_cells": list(mapper.grid.shape),
-        "files": [str(p) for p in written],
+        "grid_cells": list(final_grid.shape),
     }
+    summary_path = out_dir / "summary.json"
+    summary["files"] = [str(p) for p in [*written, summary_path]]
+    atomic_write(summary_path, (json.dumps(summary, indent=1) + "\n").encode())
+    return summary
+
+
+def _skipped(checks: LogChecks) -> str:
+    return (
+        f"{checks.few_returns} with fewer than 10 returns, "
+        f"{checks.time_backwards} stamped before earlier scans"
+    )
 
 
 def progress_stream() -> TextIO | None:

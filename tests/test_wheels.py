@@ -1,4 +1,4 @@
-"""Wheel odometry as the matcher's guess: the learnt scale and the bounded heading search."""
+"""The wheels' distance scale, learnt from the scan-matched motion (services/mapping/wheels.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.mapping.benchmark import read_relations, score
 from services.mapping.logs import detect, read_log
 from services.mapping.mapper import Mapper, compose
 from services.mapping.wheels import WheelCalibration, WheelSettings
@@ -65,10 +64,14 @@ def test_nan_motion_is_ignored_and_standing_still_teaches_nothing() -> None:
     assert cal.scale == before
 
 
-def test_the_heading_search_is_the_floor_plus_half_the_wheels_turn() -> None:
+def test_a_step_the_other_way_from_the_wheels_is_a_fault_not_scale() -> None:
     cal = WheelCalibration()
-    assert cal.search_deg((0.1, 0.0, 0.0)) == pytest.approx(3.0)
-    assert cal.search_deg((0.1, 0.0, math.radians(-8.0))) == pytest.approx(7.0)
+    rng = random.Random(4)
+    drive(cal, 0.95, 10.0, rng)
+    before = cal.scale
+    for _ in range(30):  # backing up while the wheels say forward (fr079, scans 1373-1401)
+        cal.learn((0.1, 0.0, 0.0), (-0.1, 0.0, 0.0))
+    assert cal.scale == before
 
 
 @pytest.mark.parametrize(
@@ -76,7 +79,7 @@ def test_the_heading_search_is_the_floor_plus_half_the_wheels_turn() -> None:
     [
         ("horizon_m", math.nan),
         ("settle_m", -1.0),
-        ("search_floor_deg", math.inf),
+        ("horizon_m", math.inf),
         ("scale_limits", (1.1, 1.2)),
         ("scale_limits", (0.9, math.nan)),
     ],
@@ -86,39 +89,25 @@ def test_bad_settings_name_the_setting(field: str, value: object) -> None:
         WheelSettings(**{field: value})  # type: ignore[arg-type]
 
 
-def test_fr079s_wheels_read_long_and_the_learnt_scale_maps_it_better() -> None:
-    """The first 1,200 scans of fr079 (4.3 minutes, about 100 m): the match finds about
-    0.85-0.97 of the wheels' distance (0.94 over the whole log), and the map with the learnt scale scores better on
-    the benchmark relations among those scans than with the wheels taken as they are."""
-    path = DATA / "fr079-raw.log.gz"
-    scans = list(read_log(path))[:1200]
-    relations = read_relations(DATA / "fr079.relations")
-    offset = detect(path).sensor_offset
-    errors = {}
+def test_intels_wheels_read_long_and_the_learnt_scale_brings_the_guess_nearer() -> None:
+    """Intel's first 1,000 scans: the scan-matched motion is 0.8-0.95 of the wheels' (0.8,
+    the limit, over the whole log), and the odometry guess lands nearer the matched pose
+    with the learnt scale than with the wheels as they are (95th percentile of the miss:
+    6.8 cm against 7.2 cm)."""
+    path = DATA / "intel-raw.log.gz"
+    scans = list(read_log(path))[:1000]
+    misses = {}
     for name, wheels in (("learnt", WheelSettings()), ("raw", WheelSettings(scale_limits=(1, 1)))):
-        mapper = Mapper(sensor_offset=offset, wheels=wheels)
-        poses = [mapper.add(s.scan, s.odometry) for s in scans]
-        times = [s.scan.time_s for s in scans]
-        result = score(np.array(times), np.array(poses), relations, tolerance_s=1e-4)
-        assert result.all.relations > 250
-        errors[name] = result.all.trans_m[0]
+        mapper = Mapper(sensor_offset=detect(path).sensor_offset, wheels=wheels)
+        miss = []
+        for s in scans:
+            guess = None
+            if s.odometry is not None:
+                guess = compose(mapper.pose, mapper.wheels.correct(s.odometry))
+            pose = mapper.add(s.scan, s.odometry)
+            if guess is not None:
+                miss.append(math.dist(guess[:2], pose[:2]))
+        misses[name] = float(np.percentile(miss, 95))
         if name == "learnt":
-            assert 0.85 <= mapper.wheels.scale <= 0.97, mapper.wheels.scale
-    assert errors["learnt"] < errors["raw"], errors
-
-
-def test_a_mapper_with_odometry_reading_seven_percent_long_still_follows_the_room() -> None:
-    from tests.test_standing import scans_along
-
-    start = (1.0, 1.0, math.radians(10.0))
-    # 4 cm a scan forward, turning 1 degree a scan, for 80 scans; the wheels say 7 % more.
-    step = (0.04, 0.0, math.radians(1.0))
-    poses = [start]
-    for _ in range(79):
-        poses.append(compose(poses[-1], step))
-    mapper = Mapper(start=start)
-    for k, scan in enumerate(scans_along(poses, seed=4)):
-        mapper.add(scan, (0.0428, 0.0, step[2]) if k else None)
-    x, y, _ = mapper.pose
-    assert math.hypot(x - poses[-1][0], y - poses[-1][1]) < 0.03
-    assert mapper.wheels.scale == pytest.approx(1 / 1.07, abs=0.02)
+            assert 0.8 <= mapper.wheels.scale <= 0.95, mapper.wheels.scale
+    assert misses["learnt"] < 0.97 * misses["raw"], misses

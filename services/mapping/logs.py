@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from services.mapping.mapper import Pose, Scan, relative
+from services.mapping.mapper import Pose, Scan, compose, relative
 
 Array = np.ndarray[Any, Any]
 
@@ -169,3 +169,58 @@ def read_carmen(path: Path, *, max_range_m: float = 40.0) -> Iterator[LoggedScan
             if isinstance(error, LogFormatError):
                 raise
             raise LogFormatError(f"{path}:{number}: bad {kind} line: {error}") from None
+
+
+@dataclass
+class LogChecks:
+    """What :func:`checked` skipped or repaired in a log, counted (``robotd map``'s
+    summary reports them): nothing in a log may fold the map silently."""
+
+    #: Scans with fewer than ``min_returns`` valid ranges (NaN, zero, out of range): not
+    #: matched, not mapped; their odometry is carried to the next scan.
+    few_returns: int = 0
+    #: Scans stamped more than ``max_back_s`` before the newest scan so far: skipped.
+    time_backwards: int = 0
+    #: Odometry increments that are not finite, or faster than ``max_speed_m_s`` over their
+    #: interval (or longer than ``max_step_m`` when there are no timestamps): dropped, so
+    #: that scan is matched from the last motion alone.
+    odometry_jumps: int = 0
+
+
+def checked(
+    scans: Iterator[LoggedScan] | list[LoggedScan],
+    checks: LogChecks,
+    *,
+    min_returns: int = 10,
+    max_back_s: float = 1.0,
+    max_speed_m_s: float = 10.0,
+    max_step_m: float = 5.0,
+) -> Iterator[LoggedScan]:
+    """The scans worth mapping, in order, counted into ``checks``: see :class:`LogChecks`."""
+    newest = -math.inf
+    carried: Pose | None = None  # odometry of scans skipped since the last one yielded
+    last_time: float | None = None
+    for logged in scans:
+        scan, odometry = logged.scan, logged.odometry
+        if odometry is not None:
+            dt = None if last_time is None else abs(scan.time_s - last_time)
+            step = math.hypot(odometry[0], odometry[1])
+            limit = max_step_m if not dt else max(max_speed_m_s * dt, 0.05)
+            if not all(math.isfinite(v) for v in odometry) or step > limit:
+                checks.odometry_jumps += 1
+                odometry = None
+                carried = None
+            elif carried is not None:
+                odometry = compose(carried, odometry)
+                carried = None
+        if scan.time_s < newest - max_back_s:
+            checks.time_backwards += 1
+            carried = odometry
+            continue
+        if int(scan.valid().sum()) < min_returns:
+            checks.few_returns += 1
+            carried = odometry
+            continue
+        newest = max(newest, scan.time_s)
+        last_time = scan.time_s
+        yield LoggedScan(scan, odometry, logged.reference)

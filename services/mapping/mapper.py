@@ -7,8 +7,10 @@ sits ``sensor_offset`` (x forward, y left, metres) from the base, as on the Bree
 (145 mm ahead of the wheel axis).
 
 Odometry is optional: with it, each scan's first guess is the last pose moved by the
-odometry increment, its scale learnt and its heading trusted (``wheels.py``); without it,
-the last pose moved by the last scan's matched motion (constant velocity). The first scan is put
+odometry increment (its scale learnt, ``wheels.py``), with the heading search bounded by the
+wheels' turn and the scan able to
+overrule wheels that are wrong outright; without it, the last pose moved by the last scan's
+matched motion (constant velocity). The first scan is put
 into the map at the starting pose. A robot standing still is mapped by the rules of
 :class:`StillSettings`, so that its pose cannot creep.
 """
@@ -30,6 +32,12 @@ from services.mapping.wheels import WheelCalibration, WheelSettings
 
 Array = np.ndarray[Any, Any]
 Pose = tuple[float, float, float]
+
+
+#: With odometry, a scan is also matched from the constant-velocity guess when that is
+#: this far from the odometry's (metres, radians), and the better fit is kept.
+_APART_M = 0.05
+_APART_RAD = math.radians(2.0)
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,8 @@ def wrap(angle: float) -> float:
 @dataclass
 class MapperStats:
     scans: int = 0
+    #: Scans whose odometry the scan overruled (matched better from the last motion).
+    overruled: int = 0
     #: Seconds per scan for the whole update (match + ray update + Eq. 1), thinned past
     #: 50,000 scans (:class:`~services.history.Thinned`: the distribution is kept).
     seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
@@ -157,6 +167,8 @@ class Mapper:
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
         self.stats = MapperStats()
+        #: The last match's score (mean map probability under its beams, 0..1).
+        self.score = 0.0
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
         """Valid beams as (N, 2) points in the base frame, and their ranges."""
@@ -226,7 +238,9 @@ class Mapper:
         started = time.perf_counter()
         ms = self.matcher.settings
         weights = (ms.prior_weight_xy, ms.prior_weight_theta)
-        search = None if odometry is None else self.wheels.search_deg(odometry)
+        search = None
+        if odometry is not None:
+            search = ms.odometry_search_deg + ms.search_per_turn * abs(math.degrees(odometry[2]))
         if still:
             guess = self.pose
             weights = (weights[0] + self.still.hold_weight_xy,
@@ -240,9 +254,23 @@ class Mapper:
             result = self.matcher.match(
                 self.grid, pts, guess, prior=guess, weights=weights, search_deg=search
             )
+            if odometry is not None and not still and self.wheels.settings.overrule:
+                # Wheels can be wrong outright, not only a little: fr079's report forward
+                # while the robot backs up (scans 1373-1401, 10 cm a scan). The scan, matched
+                # from the robot's last motion too, overrules them when it fits better.
+                other = compose(self.pose, self.velocity)
+                apart = relative(guess, other)
+                if math.hypot(apart[0], apart[1]) > _APART_M or abs(apart[2]) > _APART_RAD:
+                    alt = self.matcher.match(
+                        self.grid, pts, other, prior=other, weights=weights, search_deg=search
+                    )
+                    if alt.score > result.score:
+                        result = alt
+                        self.stats.overruled += 1
+            self.score = result.score
+            if odometry is not None and not still:
+                self.wheels.learn(odometry, relative(self.pose, result.pose))
             moved = relative(self.pose, result.pose)
-            if odometry is not None:
-                self.wheels.learn(odometry, moved)
             if still:
                 # Standing: the pose is the average of the matches since the robot stopped
                 # (the last ``average_scans`` of them), not the last one.
@@ -279,6 +307,14 @@ class Mapper:
             return self.keyframe
         self.keyframe = self.pose
         return self.pose
+
+    def relocate(self, pose: Pose, grid: OccupancyGrid | None = None) -> None:
+        """Put the robot at ``pose`` (a loop closure moved it), on ``grid`` if one is given
+        (the map rebuilt from corrected poses)."""
+        self.pose = pose
+        self.keyframe = None
+        if grid is not None:
+            self.grid = grid
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
         """Add base-frame points to the map at ``pose`` (default: the current pose)."""

@@ -63,6 +63,12 @@ class MatchSettings:
     #: Heading search on the coarsest level before Gauss-Newton: +- this many degrees.
     search_deg: float = 10.0
     search_step_deg: float = 2.0
+    #: With odometry, the search is held to this + ``search_per_turn`` x the wheels' turn
+    #: (degrees): over one scan a wheel's heading is good to a fraction of its turn, where
+    #: a +-10 degree search can jump to another wall's alignment in a corridor, so the
+    #: match takes no heading jump that the odometry and the scan do not both support.
+    odometry_search_deg: float = 3.0
+    search_per_turn: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,10 @@ from services.mapping.wheels import WheelSettings
 #: finds false headings), and a pull toward that pose (weights per m^2 and rad^2,
 #: Cartographer's 10 and 40 squared).
 ROBOT_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=400.0, prior_weight_theta=6400.0)
-#: The pose is the odometry + compass estimate's: its wheels are calibrated where the
-#: odometry is computed (services/odometry.py), so the matcher takes its distances as they are.
-ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0))
+#: That pose is the odometry + compass estimate's: its wheels are calibrated where the
+#: odometry is computed (services/odometry.py) and the compass holds its heading, so the
+#: matcher takes it as it is (a constant-velocity guess cannot beat it).
+ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
 
 
 class StationMapper:

@@ -31,9 +31,8 @@ import numpy as np
 
 from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.mapper import Pose, Scan, base_points, compose, insert_scan, relative
+from services.mapping.mapper import Mapper, Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
-from services.mapping.wheels import WheelCalibration, WheelSettings
 
 Array = np.ndarray[Any, Any]
 
@@ -46,8 +45,14 @@ class SlamSettings:
     submap_keyframes: int = 40
     #: Scan-match edge between keyframes, sigmas (metres, degrees).
     match_sigma: tuple[float, float] = (0.02, 0.5)
+    #: Odometry edges between keyframes (off: measured, they made both logs worse, docs/mapping.md;
+    #: the odometry seeds every front-end match instead, where the scan can overrule it).
+    odometry_edges: bool = False
     #: Odometry edge sigmas: floor plus a fraction of the distance driven (m, m/m, deg, deg/m).
     odometry_sigma: tuple[float, float, float, float] = (0.02, 0.1, 1.0, 5.0)
+    #: The odometry edge's Cauchy kernel scale (whitened units): wheels that report the
+    #: wrong way (fr079's, backing up) are outliers, not evidence.
+    odometry_kernel: float = 1.0
     loop_every: int = 3
     #: The nearest this many finished submaps are searched.
     loop_candidates: int = 2
@@ -64,6 +69,9 @@ class SlamSettings:
     #: Loop edge sigmas (m, deg) and the Cauchy kernel's scale (whitened units).
     loop_sigma: tuple[float, float] = (0.05, 1.0)
     loop_kernel: float = 1.0
+    #: The front end's map is rebuilt when a closure moves the robot more than this.
+    rebuild_m: float = 0.05
+    rebuild_deg: float = 0.5
 
 
 @dataclass
@@ -110,6 +118,7 @@ class SlamStats:
     keyframes: int = 0
     loops_accepted: int = 0
     loops_rejected: int = 0
+    rebuilds: int = 0
     seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
 
 
@@ -124,33 +133,38 @@ class SlamMapper:
         *,
         start: Pose = (0.0, 0.0, 0.0),
         sensor_offset: tuple[float, float] = (0.0, 0.0),
-        wheels: WheelSettings | None = None,
     ) -> None:
         self.grid_settings = grid or GridSettings()
-        self.wheels = WheelCalibration(wheels)
         self.settings = settings or SlamSettings()
-        self.matcher = ScanMatcher(match)
+        #: The front end: robotd map's own mapper, every scan against one growing map.
+        self.front = Mapper(self.grid_settings, match, start=start, sensor_offset=sensor_offset)
         self.refiner = ScanMatcher(
-            MatchSettings(search_deg=0.0, iterations=(2, 3, 8))
+            MatchSettings(search_deg=0.0)
             if match is None
             else dataclasses.replace(match, search_deg=0.0)
         )
         self.sensor_offset = sensor_offset
-        self.pose: Pose = start
-        self.velocity: Pose = (0.0, 0.0, 0.0)
         self.stats = SlamStats()
         self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        #: Keyframe poses: optimised (the graph's frame), and as the front end had them.
         self.estimates: list[Pose] = []
+        self.front_poses: list[Pose] = []
         #: Keyframe scans (base-frame points and ranges), for submaps and the final map.
         self.keyframe_points: list[tuple[Array, Array]] = []
+        #: Each keyframe's score against its own submap (for judging a closure's).
+        self.keyframe_scores: list[float] = []
         self.submaps: list[Submap] = []
         #: Per scan: time, its keyframe and its pose in that keyframe's frame.
         self.scan_poses: list[tuple[float, int, Pose]] = []
         self._odometry_since: Pose = (0.0, 0.0, 0.0)
-        self._first = True
-        #: The last scan's score against its submap, and each keyframe's.
-        self._score = 0.0
-        self.keyframe_scores: list[float] = []
+
+    @property
+    def pose(self) -> Pose:
+        """The newest scan's pose in the optimised frame."""
+        if not self.scan_poses:
+            return self.front.pose
+        _, k, rel = self.scan_poses[-1]
+        return compose(self.estimates[k], rel)
 
     # ------------------------------------------------------------------ front end
 
@@ -159,83 +173,73 @@ class SlamMapper:
 
     def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
         started = time.perf_counter()
-        pts, ranges = self.points(scan)
-        raw = odometry
+        front = self.front.add(scan, odometry)
         if odometry is not None:
-            odometry = self.wheels.correct(odometry)
-            self._odometry_since = compose(self._odometry_since, odometry)
-        if self._first:
-            self._first = False
-            self._new_keyframe(pts, ranges, self.pose, odometry_edge=False)
+            corrected = self.front.wheels.correct(odometry)
+            self._odometry_since = compose(self._odometry_since, corrected)
+        st = self.settings
+        if not self.front_poses:
+            self._new_keyframe(scan, front, odometry_edge=False)
         else:
-            guess = compose(self.pose, self.velocity if odometry is None else odometry)
-            pose = guess
-            submap = self._matching_submap()
-            if len(pts) >= 10 and submap is not None:
-                anchor = self.estimates[submap.anchor]
-                search = None if raw is None else self.wheels.search_deg(raw)
-                local = self.matcher.match(
-                    submap.grid, pts, relative(anchor, guess), search_deg=search
-                )
-                pose = compose(anchor, local.pose)
-                self._score = local.score
-            self.velocity = relative(self.pose, pose)
-            if raw is not None:
-                self.wheels.learn(raw, self.velocity)
-            self.pose = pose
-            kf = len(self.estimates) - 1
-            moved = relative(self.estimates[kf], pose)
+            moved = relative(self.front_poses[-1], front)
             if (
-                math.hypot(moved[0], moved[1]) >= self.settings.keyframe_m
-                or abs(math.degrees(moved[2])) >= self.settings.keyframe_deg
+                math.hypot(moved[0], moved[1]) >= st.keyframe_m
+                or abs(math.degrees(moved[2])) >= st.keyframe_deg
             ):
-                self._new_keyframe(pts, ranges, pose, odometry_edge=odometry is not None)
-        kf = len(self.estimates) - 1
-        self.scan_poses.append((scan.time_s, kf, relative(self.estimates[kf], self.pose)))
+                self._new_keyframe(
+                    scan, front, odometry_edge=odometry is not None and st.odometry_edges
+                )
+        k = len(self.estimates) - 1
+        self.scan_poses.append((scan.time_s, k, relative(self.front_poses[k], self.front.pose)))
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
         return self.pose
 
-    def _matching_submap(self) -> Submap | None:
-        active = self.submaps[-2:]
-        return active[0] if active else None
-
     # ------------------------------------------------------------------ graph
 
-    def _new_keyframe(self, pts: Array, ranges: Array, pose: Pose, *, odometry_edge: bool) -> None:
+    def _new_keyframe(self, scan: Scan, front: Pose, *, odometry_edge: bool) -> None:
         st = self.settings
+        pts, ranges = self.points(scan)
         k = len(self.estimates)
         new = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        values.insert(k, gtsam.Pose2(*pose))
         if k == 0:
+            estimate = front
             prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))
-            new.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*pose), prior))
+            new.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*front), prior))
         else:
-            previous = self.estimates[k - 1]
+            between = relative(self.front_poses[k - 1], front)
+            estimate = compose(self.estimates[k - 1], between)
             sm, sdeg = st.match_sigma
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sm, sm, math.radians(sdeg)]))
-            new.add(
-                gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*relative(previous, pose)), noise)
-            )
+            new.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*between), noise))
             if odometry_edge:
                 odo = self._odometry_since
                 d = math.hypot(odo[0], odo[1])
                 a0, a1, r0, r1 = st.odometry_sigma
                 s_xy = a0 + a1 * d
                 s_th = math.radians(r0 + r1 * d) + 0.1 * abs(odo[2])
-                noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th]))
-                new.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*odo), noise))
+                robust = gtsam.noiseModel.Robust.Create(
+                    gtsam.noiseModel.mEstimator.Cauchy.Create(st.odometry_kernel),
+                    gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th])),
+                )
+                new.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*odo), robust))
+        values.insert(k, gtsam.Pose2(*estimate))
         self._odometry_since = (0.0, 0.0, 0.0)
         self.isam.update(new, values)
-        self.estimates.append(pose)
-        self.estimates[k] = self._estimate(k)
+        self.estimates.append(self._estimate(k))
+        self.front_poses.append(front)
         self.keyframe_points.append((pts, ranges))
-        self.keyframe_scores.append(self._score)
         self.stats.keyframes += 1
         # Submaps: a new one every half submap; each keyframe goes into the two newest.
         if not self.submaps or len(self.submaps[-1].keyframes) >= st.submap_keyframes // 2:
             self.submaps.append(Submap(k, OccupancyGrid(self.grid_settings)))
+        own = self.submaps[-2] if len(self.submaps) > 1 else self.submaps[-1]
+        score = 0.0
+        if own.keyframes and len(pts) >= 10:
+            local = relative(self.estimates[own.anchor], self.estimates[k])
+            score = self.refiner.match(own.grid, pts, local).score
+        self.keyframe_scores.append(score)
         for submap in self.submaps[-3:]:
             if len(submap.keyframes) < st.submap_keyframes:
                 self._insert(submap, k)
@@ -243,7 +247,6 @@ class SlamMapper:
                 submap.grid = FrozenField.of(submap.grid)
         if k % st.loop_every == 0 and k > 0:
             self._close_loops(k)
-        self.pose = self.estimates[k]
 
     def _estimate(self, k: int) -> Pose:
         p = self.isam.calculateEstimatePose2(k)
@@ -301,6 +304,26 @@ class SlamMapper:
                 (p.x(), p.y(), p.theta())
                 for p in (result.atPose2(j) for j in range(len(self.estimates)))
             ]
+            self._follow(k)
+
+    def _follow(self, k: int) -> None:
+        """After a closure: the front end's robot moves to the corrected pose and, when the
+        correction since the last rebuild is large, its map is rebuilt from the keyframes at
+        their optimised poses (so the place it came back to is matched as mapped)."""
+        st = self.settings
+        offset = relative(self.front_poses[k], self.front.pose)
+        corrected = compose(self.estimates[k], offset)
+        jump = relative(self.front.pose, corrected)
+        grid = None
+        if (
+            math.hypot(jump[0], jump[1]) > st.rebuild_m
+            or abs(math.degrees(jump[2])) > st.rebuild_deg
+        ):
+            grid = self.build_map()
+            self.stats.rebuilds += 1
+            # Every keyframe is now where the graph has it, in the front end's frame too.
+            self.front_poses = list(self.estimates)
+            self.front.relocate(corrected, grid)
 
     def _search(
         self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0

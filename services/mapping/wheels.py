@@ -1,24 +1,15 @@
-"""Wheel odometry as the matcher's first guess: its scale learnt online, its heading trusted.
+"""Wheel odometry as the matcher's first guess: its distance scale, learnt online.
 
-Two things make raw wheel odometry a poor guess for a scan matcher, and both are measured on
-the Freiburg logs (bench/slam.py):
-
-* **Scale.** Wheels that are worn, under-inflated or on carpet report a distance a few per
-  cent off, always the same way: the systematic error of Borenstein and Feng's UMBmark. On
-  fr079 the matched motion is 0.93-0.94 of the wheels' over the whole log; left as it is, the
-  guess is 7 cm off every metre, and on fr079 that alone took ``robotd map`` from 0.041 m to
-  0.090 m on the benchmark metric. :class:`WheelCalibration` learns the ratio by least
-  squares of the matched translation on the wheels' (sum d.o / sum o.o), forgetting over
-  ``horizon_m`` of driving so a change of floor is followed, and clamps it to
-  ``scale_limits``. Until ``settle_m`` has been driven the wheels are taken as they are.
-* **Heading.** Over one scan period a wheel's heading is good to a small fraction of the turn,
-  where the scan matcher's coarse heading search (+-10 degrees, for odometry-free mapping)
-  can jump to another wall's alignment in a corridor. With odometry the search is held to
-  ``search_floor_deg`` + ``search_per_turn`` x the turn the wheels report, so the match can
-  take no heading jump that the odometry and the scan do not both support (issue 13).
-
-Rotation is not rescaled: on fr079 and Intel a learnt rotation scale made the maps worse
-(docs/mapping.md).
+Wheels that are worn, under-inflated or on carpet report a distance a few per cent off,
+always the same way: the systematic error of Borenstein and Feng's UMBmark. The scan-matched
+motion is 0.94 of the wheels' over fr079, and at most 0.8 of them over Intel (their guess
+misses the match by 19 cm at the 95th percentile, 16 cm with the learnt scale).
+:class:`WheelCalibration` learns the ratio by least squares of the matched translation on
+the wheels' (sum d.o / sum o.o), forgetting over ``horizon_m`` of driving so a change of
+floor is followed, and clamps it to ``scale_limits``. Until ``settle_m`` has been driven the
+wheels are taken as they are. Steps where the scan found the robot going another way than
+the wheels say (fr079's report forward while it backs up) are wheel faults, not scale, and
+are left out. Rotation is not rescaled: a learnt rotation scale made both logs worse.
 """
 
 from __future__ import annotations
@@ -36,14 +27,15 @@ class WheelSettings:
     horizon_m: float = 20.0
     settle_m: float = 1.0
     scale_limits: tuple[float, float] = (0.8, 1.25)
-    search_floor_deg: float = 3.0
-    search_per_turn: float = 0.5
+    #: Whether the scan may overrule the wheels: matched from the last motion too when the
+    #: two guesses are apart, the better fit kept (``Mapper.add_points``).
+    overrule: bool = True
 
     def __post_init__(self) -> None:
         low, high = self.scale_limits
         if not (0.0 < low <= 1.0 <= high and math.isfinite(high)):
             raise ValueError(f"scale_limits must be 0 < low <= 1 <= high, got {self.scale_limits}")
-        for name in ("horizon_m", "settle_m", "search_floor_deg", "search_per_turn"):
+        for name in ("horizon_m", "settle_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -51,7 +43,7 @@ class WheelSettings:
 
 class WheelCalibration:
     """The wheels' distance scale, learnt from matched motion (``learn``), applied to each
-    odometry increment (``correct``); ``search_deg`` bounds the heading search."""
+    odometry increment (``correct``)."""
 
     def __init__(self, settings: WheelSettings | None = None) -> None:
         self.settings = settings or WheelSettings()
@@ -72,16 +64,14 @@ class WheelCalibration:
         s = self.scale
         return (odometry[0] * s, odometry[1] * s, odometry[2])
 
-    def search_deg(self, odometry: Pose) -> float:
-        """Half-width (degrees) of the heading search around an odometry-seeded guess."""
-        st = self.settings
-        return st.search_floor_deg + st.search_per_turn * abs(math.degrees(odometry[2]))
-
     def learn(self, odometry: Pose, matched: Pose) -> None:
         """Add one scan: the raw increment and the motion the match found (same frame)."""
         d = math.hypot(odometry[0], odometry[1])
         if not (math.isfinite(d) and all(math.isfinite(v) for v in matched)):
             return
+        m = math.hypot(matched[0], matched[1])
+        if d > 0.01 and matched[0] * odometry[0] + matched[1] * odometry[1] < 0.5 * d * m:
+            return  # the other way from the wheels: a wheel fault, not their scale
         horizon = self.settings.horizon_m
         keep = math.exp(-d / horizon) if horizon > 0.0 else 0.0
         self._matched_dot_wheels = keep * self._matched_dot_wheels + (
