@@ -1,21 +1,17 @@
 """Pose-graph SLAM under the mapper: keyframes, submaps, loop closures, optimised by GTSAM.
 
-The front end is the mapper of ``mapper.py`` made local: every scan is matched (the same
-Gauss-Newton matcher on Toda's lateral-inhibited endpoint field) to the older of two active
-submaps, each a grid in the frame of its first keyframe, so a submap is rigid and moves with
-that keyframe when the graph is optimised (as in Cartographer). A scan that is
-``keyframe_m`` / ``keyframe_deg`` from the last keyframe becomes a node of the graph, joined
-to the previous one by two edges: the matched motion, and, when there is odometry, the
-wheels' motion with a covariance that grows with the distance driven (so odometry
-constrains the graph, not only seeds the match).
+The front end is ``robotd map``'s :class:`~services.mapping.mapper.Mapper`, every scan
+matched to one growing map. A scan ``keyframe_m`` / ``keyframe_deg`` from the last keyframe
+becomes a node, joined to the previous one by the matched motion. Keyframes also go into
+submaps (grids in their first keyframe's frame, rigid, as in Cartographer), frozen when full.
 
-Loop closures: every ``loop_every`` keyframes, the finished submaps near the robot are
-searched for the newest keyframe's scan: a correlative search (every heading and offset
-in a window, scored on the coarsest, max-pooled level of the field), the best candidates
-refined on the finest level, and the best accepted only above ``loop_min_score``. A closure
-is an edge from the submap's first keyframe to the new one under a Cauchy kernel, so one
-false closure cannot fold the map. GTSAM's iSAM2 (Kaess et al. 2012) updates the graph
-incrementally; every scan's pose is kept relative to its keyframe and so follows it.
+Every ``loop_every`` keyframes the finished submaps near the robot are searched for the
+newest keyframe's scan: refined from the estimate, and when that does not fit, a correlative
+search (every heading and offset in a window, on the coarsest, max-pooled level); accepted
+above ``loop_score_share`` of the keyframe's score against its own submap. A closure is an
+edge under a Cauchy kernel, so one false closure cannot fold the map; iSAM2 (Kaess et al.
+2012) updates the graph. A closure that moves the robot far rebuilds the front end's map
+from the optimised keyframes. Every scan's pose is kept relative to its keyframe.
 """
 
 from __future__ import annotations
@@ -66,6 +62,8 @@ class SlamSettings:
     #: ``loop_min_score``.
     loop_score_share: float = 0.9
     loop_min_score: float = 0.3
+    #: A submap is searched only if this share of the scan falls on it at the estimate.
+    loop_min_inside: float = 0.5
     #: Loop edge sigmas (m, deg) and the Cauchy kernel's scale (whitened units).
     loop_sigma: tuple[float, float] = (0.05, 1.0)
     loop_kernel: float = 1.0
@@ -165,8 +163,6 @@ class SlamMapper:
             return self.front.pose
         _, k, rel = self.scan_poses[-1]
         return compose(self.estimates[k], rel)
-
-    # ------------------------------------------------------------------ front end
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
         return base_points(scan, self.sensor_offset)
@@ -281,7 +277,10 @@ class SlamMapper:
         added = False
         for _, submap in candidates[: st.loop_candidates]:
             anchor = self.estimates[submap.anchor]
-            found = self._search(submap.grid, pts, relative(anchor, here), self.keyframe_scores[k])
+            guess = relative(anchor, here)
+            if self._inside(submap.grid, pts, guess) < st.loop_min_inside:
+                continue  # the scan sees mostly what this submap never saw: not a candidate
+            found = self._search(submap.grid, pts, guess, self.keyframe_scores[k])
             if found is None:
                 self.stats.loops_rejected += 1
                 continue
@@ -325,12 +324,30 @@ class SlamMapper:
             self.front_poses = list(self.estimates)
             self.front.relocate(corrected, grid)
 
+    @staticmethod
+    def _inside(grid: MatchField, pts: Array, guess: Pose) -> float:
+        """The share of ``pts`` at ``guess`` (submap frame) that fall on the submap's field."""
+        c, s = math.cos(guess[2]), math.sin(guess[2])
+        wx = c * pts[:, 0] - s * pts[:, 1] + guess[0] - grid.origin[0]
+        wy = s * pts[:, 0] + c * pts[:, 1] + guess[1] - grid.origin[1]
+        rows, cols = grid.pyramid[0].shape
+        inside = (wx >= 0) & (wy >= 0) & (wx < cols * grid.resolution)
+        inside &= wy < rows * grid.resolution
+        return float(inside.mean()) if len(pts) else 0.0
+
     def _search(
         self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0
     ) -> Pose | None:
-        """Correlative search for ``pts`` around ``guess`` (submap frame), refined; the pose
-        if it scores ``loop_score_share`` of ``own_score`` and at least ``loop_min_score``."""
+        """``pts`` matched around ``guess`` (submap frame): refined from the guess, and when
+        that does not fit, by a correlative search; the pose if it scores
+        ``loop_score_share`` of ``own_score`` and at least ``loop_min_score``."""
         st = self.settings
+        needed = max(st.loop_min_score, st.loop_score_share * own_score)
+        # Most revisits are small corrections (the front end matched the old map already):
+        # one refinement settles them, and the search is for the robot that drifted.
+        direct = self.refiner.match(grid, pts, guess)
+        if direct.score >= needed:
+            return direct.pose
         level = grid.levels - 1
         cell = grid.resolution * (1 << level)
         field_ = grid.pyramid[level]
@@ -363,7 +380,6 @@ class SlamMapper:
             refined = self.refiner.match(grid, pts, candidate)
             if winner is None or refined.score > winner[0]:
                 winner = (refined.score, refined.pose)
-        needed = max(st.loop_min_score, st.loop_score_share * own_score)
         if winner is None or winner[0] < needed:
             return None
         return winner[1]
