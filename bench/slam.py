@@ -14,6 +14,7 @@ figures on the same metric (tests/data/README.md). Prints a table and a JSON lin
 
     python bench/slam.py                  # both logs, both modes, both mappers (~5 min)
     python bench/slam.py --logs fr079 --mappers graph --modes odometry
+    python bench/slam.py --logs intel --modes odometry --pictures docs/pictures
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ REFERENCES = {
 }
 
 
-def run(log: str, mode: str, mapper: str) -> dict[str, Any]:
+def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[str, Any]:
     path = DATA / f"{log}-raw.log.gz"
     relations = read_relations(DATA / f"{log}.relations")
     info = detect(path)
@@ -79,6 +80,13 @@ def run(log: str, mode: str, mapper: str) -> dict[str, Any]:
         seconds = plain.stats.seconds_array()
         extra = {}
     wall = time.perf_counter() - started
+    if pictures is not None:
+        grid = slam.build_map() if mapper == "graph" else plain.grid
+        from services.mapping.files import png_bytes
+
+        pictures.mkdir(parents=True, exist_ok=True)
+        path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
+        (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(grid, path_xy))
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
 
     def errors(e: Errors) -> dict[str, Any]:
@@ -101,7 +109,7 @@ def run(log: str, mode: str, mapper: str) -> dict[str, Any]:
     }
 
 
-def _job(job: tuple[str, str, str]) -> dict[str, Any]:
+def _job(job: tuple[str, str, str, Path | None]) -> dict[str, Any]:
     return run(*job)
 
 
@@ -135,8 +143,14 @@ def main(argv: list[str] | None = None) -> int:
                         default=["mapper", "graph"])  # fmt: skip
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", type=Path, help="also write the figures here")
+    parser.add_argument("--pictures", type=Path, help="write each run's map.png into this folder")
     args = parser.parse_args(argv)
-    jobs = [(log, mode, m) for log in args.logs for mode in args.modes for m in args.mappers]
+    jobs = [
+        (log, mode, m, args.pictures)
+        for log in args.logs
+        for mode in args.modes
+        for m in args.mappers
+    ]
     # One process per run (maxtasksperchild=1): each peak RSS is that run's alone.
     with multiprocessing.Pool(args.jobs, maxtasksperchild=1) as pool:
         results = pool.map(_job, jobs, chunksize=1)
