@@ -28,12 +28,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.slam import DATA, TOLERANCE_S, map_scans  # noqa: E402
 from services.mapping.benchmark import read_relations, score  # noqa: E402
 from services.mapping.logs import detect, read_log  # noqa: E402
-from services.mapping.mapper import Mapper  # noqa: E402
 
-DATA = ROOT / "tests" / "data"
-TOLERANCE_S = {"fr079": 1e-4, "intel": 0.006}
 #: The moved starts (metres in x and y): the issue's three sizes, two directions.
 SHIFTS: tuple[tuple[float, float], ...] = (
     (0.0, 0.0),
@@ -48,21 +46,10 @@ SHIFTS: tuple[tuple[float, float], ...] = (
 def run(job: tuple[str, str, str, tuple[float, float]]) -> dict[str, Any]:
     log, mode, mapper, (dx, dy) = job
     path = DATA / f"{log}-raw.log.gz"
-    info = detect(path)
     scans = list(read_log(path))
-    odometry = mode == "odometry"
-    start = (dx, dy, 0.0)
-    if mapper == "graph":
-        from services.mapping.slam import SlamMapper
-
-        slam = SlamMapper(sensor_offset=info.sensor_offset, start=start)
-        for s in scans:
-            slam.add(s.scan, s.odometry if odometry else None)
-        trajectory = slam.trajectory()
-    else:
-        plain = Mapper(sensor_offset=info.sensor_offset, start=start)
-        poses = [plain.add(s.scan, s.odometry if odometry else None) for s in scans]
-        trajectory = np.column_stack([[s.scan.time_s for s in scans], np.array(poses)])
+    mapped = map_scans(scans, detect(path).sensor_offset, odometry=mode == "odometry",
+                       mapper=mapper, start=(dx, dy, 0.0))  # fmt: skip
+    trajectory = mapped.trajectory
     relations = read_relations(DATA / f"{log}.relations")
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
     return {"log": log, "mode": mode, "mapper": mapper, "shift_m": [dx, dy],

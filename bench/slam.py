@@ -25,6 +25,8 @@ import multiprocessing
 import resource
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from services.mapping.benchmark import Errors, read_relations, score  # noqa: E402
-from services.mapping.logs import detect, read_log  # noqa: E402
+from services.mapping.grid import OccupancyGrid  # noqa: E402
+from services.mapping.logs import LoggedScan, detect, read_log  # noqa: E402
 from services.mapping.mapper import Mapper  # noqa: E402
 
 DATA = ROOT / "tests" / "data"
@@ -54,39 +57,57 @@ REFERENCES = {
 }
 
 
+@dataclass
+class Mapped:
+    """One log mapped: (time_s, x, y, yaw) per scan, seconds per scan, the mapper's counts."""
+
+    trajectory: np.ndarray[Any, Any]
+    seconds: np.ndarray[Any, Any]
+    extra: dict[str, int]
+    #: The map (the graph's is built from its optimised keyframes only when asked).
+    grid: Callable[[], OccupancyGrid]
+
+
+def map_scans(
+    scans: list[LoggedScan],
+    sensor_offset: tuple[float, float],
+    *,
+    odometry: bool,
+    mapper: str,
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> Mapped:
+    """Map ``scans`` with ``mapper`` ("mapper" or "graph") from ``start``."""
+    if mapper == "graph":
+        from services.mapping.slam import SlamMapper
+
+        slam = SlamMapper(sensor_offset=sensor_offset, start=start)
+        for s in scans:
+            slam.add(s.scan, s.odometry if odometry else None)
+        extra = {"loops_accepted": slam.stats.loops_accepted,
+                 "loops_rejected": slam.stats.loops_rejected,
+                 "keyframes": slam.stats.keyframes}  # fmt: skip
+        return Mapped(slam.trajectory(), slam.stats.seconds.array()[:, 0], extra, slam.build_map)
+    plain = Mapper(sensor_offset=sensor_offset, start=start)
+    poses = [plain.add(s.scan, s.odometry if odometry else None) for s in scans]
+    trajectory = np.column_stack([[s.scan.time_s for s in scans], np.array(poses)])
+    return Mapped(trajectory, plain.stats.seconds_array(), {}, lambda: plain.grid)
+
+
 def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[str, Any]:
     path = DATA / f"{log}-raw.log.gz"
     relations = read_relations(DATA / f"{log}.relations")
     info = detect(path)
     scans = list(read_log(path))
-    odometry = mode == "odometry"
     started = time.perf_counter()
-    if mapper == "graph":
-        from services.mapping.slam import SlamMapper
-
-        slam = SlamMapper(sensor_offset=info.sensor_offset)
-        for s in scans:
-            slam.add(s.scan, s.odometry if odometry else None)
-        trajectory = slam.trajectory()
-        seconds = slam.stats.seconds.array()[:, 0]
-        extra = {"loops_accepted": slam.stats.loops_accepted,
-                 "loops_rejected": slam.stats.loops_rejected,
-                 "keyframes": slam.stats.keyframes}  # fmt: skip
-    else:
-        plain = Mapper(sensor_offset=info.sensor_offset)
-        poses = [plain.add(s.scan, s.odometry if odometry else None) for s in scans]
-        times = [s.scan.time_s for s in scans]
-        trajectory = np.column_stack([times, np.array(poses)])
-        seconds = plain.stats.seconds_array()
-        extra = {}
+    mapped = map_scans(scans, info.sensor_offset, odometry=mode == "odometry", mapper=mapper)
     wall = time.perf_counter() - started
+    trajectory, seconds, extra = mapped.trajectory, mapped.seconds, mapped.extra
     if pictures is not None:
-        grid = slam.build_map() if mapper == "graph" else plain.grid
         from services.mapping.files import png_bytes
 
         pictures.mkdir(parents=True, exist_ok=True)
         path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
-        (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(grid, path_xy))
+        (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(mapped.grid(), path_xy))
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
 
     def errors(e: Errors) -> dict[str, Any]:

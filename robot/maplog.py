@@ -47,17 +47,12 @@ def map_log(
     """Map ``log`` into ``out_dir``; returns the summary it writes to summary.json."""
     info = detect(log)
     checks = LogChecks()
-    read = 0
-
-    def counted() -> Any:
-        nonlocal read
-        for logged in read_log(log):
-            read += 1
-            yield logged
-
-    scans = list(checked(counted(), checks))
+    scans = list(checked(read_log(log), checks))
     if not scans:
-        raise ValueError(f"{log}: no scans to map ({read} read, {_skipped(checks)})")
+        raise ValueError(
+            f"{log}: no scans to map ({checks.read} read, {checks.few_returns} with fewer "
+            f"than 10 returns, {checks.time_backwards} stamped before earlier scans)"
+        )
     first = scans[0].reference or (0.0, 0.0, 0.0)
     grid = GridSettings(resolution_m=resolution_m, field=field)  # type: ignore[arg-type]
     use_graph = loops and graph_available()
@@ -106,7 +101,7 @@ def map_log(
         "log": str(log),
         "mapper": "pose graph" if use_graph else "scan matcher",
         "odometry": odometry,
-        "scans_read": read,
+        "scans_read": checks.read,
         "scans_mapped": len(scans),
         "skipped": {
             "few_returns": checks.few_returns,
@@ -128,13 +123,6 @@ def map_log(
     summary["files"] = [str(p) for p in [*written, summary_path]]
     atomic_write(summary_path, (json.dumps(summary, indent=1) + "\n").encode())
     return summary
-
-
-def _skipped(checks: LogChecks) -> str:
-    return (
-        f"{checks.few_returns} with fewer than 10 returns, "
-        f"{checks.time_backwards} stamped before earlier scans"
-    )
 
 
 def progress_stream() -> TextIO | None:

@@ -176,6 +176,8 @@ class LogChecks:
     """What :func:`checked` skipped or repaired in a log, counted (``robotd map``'s
     summary reports them): nothing in a log may fold the map silently."""
 
+    #: Scans read from the log, skipped or not.
+    read: int = 0
     #: Scans with fewer than ``min_returns`` valid ranges (NaN, zero, out of range): not
     #: matched, not mapped; their odometry is carried to the next scan.
     few_returns: int = 0
@@ -201,6 +203,7 @@ def checked(
     carried: Pose | None = None  # odometry of scans skipped since the last one yielded
     last_time: float | None = None
     for logged in scans:
+        checks.read += 1
         scan, odometry = logged.scan, logged.odometry
         if odometry is not None:
             dt = None if last_time is None else abs(scan.time_s - last_time)

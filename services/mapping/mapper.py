@@ -8,9 +8,8 @@ sits ``sensor_offset`` (x forward, y left, metres) from the base, as on the Bree
 
 Odometry is optional: with it, each scan's first guess is the last pose moved by the
 odometry increment (its scale learnt, ``wheels.py``), with the heading search bounded by the
-wheels' turn and the scan able to
-overrule wheels that are wrong outright; without it, the last pose moved by the last scan's
-matched motion (constant velocity). The first scan is put
+wheels' turn and the scan able to overrule wheels that are wrong outright; without it, the
+last pose moved by the last scan's matched motion (constant velocity). The first scan is put
 into the map at the starting pose. A robot standing still is mapped by the rules of
 :class:`StillSettings`, so that its pose cannot creep.
 """
@@ -32,12 +31,6 @@ from services.mapping.wheels import WheelCalibration, WheelSettings
 
 Array = np.ndarray[Any, Any]
 Pose = tuple[float, float, float]
-
-
-#: With odometry, a scan is also matched from the constant-velocity guess when that is
-#: this far from the odometry's (metres, radians), and the better fit is kept.
-_APART_M = 0.05
-_APART_RAD = math.radians(2.0)
 
 
 @dataclass(frozen=True)
@@ -167,8 +160,6 @@ class Mapper:
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
         self.stats = MapperStats()
-        #: The last match's score (mean map probability under its beams, 0..1).
-        self.score = 0.0
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
         """Valid beams as (N, 2) points in the base frame, and their ranges."""
@@ -254,23 +245,26 @@ class Mapper:
             result = self.matcher.match(
                 self.grid, pts, guess, prior=guess, weights=weights, search_deg=search
             )
-            if odometry is not None and not still and self.wheels.settings.overrule:
+            wheels = self.wheels.settings
+            if odometry is not None and not still and wheels.overrule:
                 # Wheels can be wrong outright, not only a little: fr079's report forward
                 # while the robot backs up (scans 1373-1401, 10 cm a scan). The scan, matched
                 # from the robot's last motion too, overrules them when it fits better.
                 other = compose(self.pose, self.velocity)
                 apart = relative(guess, other)
-                if math.hypot(apart[0], apart[1]) > _APART_M or abs(apart[2]) > _APART_RAD:
+                if (
+                    math.hypot(apart[0], apart[1]) > wheels.overrule_apart_m
+                    or abs(math.degrees(apart[2])) > wheels.overrule_apart_deg
+                ):
                     alt = self.matcher.match(
                         self.grid, pts, other, prior=other, weights=weights, search_deg=search
                     )
                     if alt.score > result.score:
                         result = alt
                         self.stats.overruled += 1
-            self.score = result.score
-            if odometry is not None and not still:
-                self.wheels.learn(odometry, relative(self.pose, result.pose))
             moved = relative(self.pose, result.pose)
+            if odometry is not None and not still:
+                self.wheels.learn(odometry, moved)
             if still:
                 # Standing: the pose is the average of the matches since the robot stopped
                 # (the last ``average_scans`` of them), not the last one.
@@ -308,13 +302,12 @@ class Mapper:
         self.keyframe = self.pose
         return self.pose
 
-    def relocate(self, pose: Pose, grid: OccupancyGrid | None = None) -> None:
-        """Put the robot at ``pose`` (a loop closure moved it), on ``grid`` if one is given
-        (the map rebuilt from corrected poses)."""
+    def relocate(self, pose: Pose, grid: OccupancyGrid) -> None:
+        """Put the robot at ``pose`` on ``grid``: a loop closure moved it, and the map was
+        rebuilt from the corrected poses."""
         self.pose = pose
         self.keyframe = None
-        if grid is not None:
-            self.grid = grid
+        self.grid = grid
 
     def insert(self, pts: Array, ranges: Array, pose: Pose | None = None) -> None:
         """Add base-frame points to the map at ``pose`` (default: the current pose)."""

@@ -170,10 +170,10 @@ class SlamMapper:
     def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
         started = time.perf_counter()
         front = self.front.add(scan, odometry)
-        if odometry is not None:
+        st = self.settings
+        if odometry is not None and st.odometry_edges:
             corrected = self.front.wheels.correct(odometry)
             self._odometry_since = compose(self._odometry_since, corrected)
-        st = self.settings
         if not self.front_poses:
             self._new_keyframe(scan, front, odometry_edge=False)
         else:
@@ -306,23 +306,22 @@ class SlamMapper:
             self._follow(k)
 
     def _follow(self, k: int) -> None:
-        """After a closure: the front end's robot moves to the corrected pose and, when the
-        correction since the last rebuild is large, its map is rebuilt from the keyframes at
-        their optimised poses (so the place it came back to is matched as mapped)."""
+        """After a closure that moves the robot more than ``rebuild_m`` / ``rebuild_deg``:
+        the front end's map is rebuilt from the keyframes at their optimised poses and its
+        robot put at the corrected pose (so the place it came back to is matched as mapped).
+        A smaller correction stays in the graph alone."""
         st = self.settings
         offset = relative(self.front_poses[k], self.front.pose)
         corrected = compose(self.estimates[k], offset)
         jump = relative(self.front.pose, corrected)
-        grid = None
         if (
             math.hypot(jump[0], jump[1]) > st.rebuild_m
             or abs(math.degrees(jump[2])) > st.rebuild_deg
         ):
-            grid = self.build_map()
             self.stats.rebuilds += 1
             # Every keyframe is now where the graph has it, in the front end's frame too.
             self.front_poses = list(self.estimates)
-            self.front.relocate(corrected, grid)
+            self.front.relocate(corrected, self.build_map())
 
     @staticmethod
     def _inside(grid: MatchField, pts: Array, guess: Pose) -> float:

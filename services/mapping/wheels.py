@@ -28,14 +28,17 @@ class WheelSettings:
     settle_m: float = 1.0
     scale_limits: tuple[float, float] = (0.8, 1.25)
     #: Whether the scan may overrule the wheels: matched from the last motion too when the
-    #: two guesses are apart, the better fit kept (``Mapper.add_points``).
+    #: two guesses are more than ``overrule_apart_m`` or ``overrule_apart_deg`` apart, the
+    #: better fit kept (``Mapper.add_points``).
     overrule: bool = True
+    overrule_apart_m: float = 0.05
+    overrule_apart_deg: float = 2.0
 
     def __post_init__(self) -> None:
         low, high = self.scale_limits
         if not (0.0 < low <= 1.0 <= high and math.isfinite(high)):
             raise ValueError(f"scale_limits must be 0 < low <= 1 <= high, got {self.scale_limits}")
-        for name in ("horizon_m", "settle_m"):
+        for name in ("horizon_m", "settle_m", "overrule_apart_m", "overrule_apart_deg"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
