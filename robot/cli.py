@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from robot.config import FAULTS, Config, ConfigError, load_config, to_toml
+from robot.sim.scenarios import SCENARIOS
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
 #: Faults that act on what only the running daemon does (a wedge after 3 s of sweeping, the
@@ -119,7 +120,7 @@ def _parser() -> argparse.ArgumentParser:
     sim = commands.add_parser(
         "sim", help="run the daemon against the simulated robot in a simulated world"
     )
-    sim.add_argument("--scenario", default="room", choices=["room", "trees", "hall", "yard"])
+    sim.add_argument("--scenario", default="room", choices=list(SCENARIOS))
     sim.add_argument(
         "--out", metavar="DIR", help="output directory (default: ./robotd-out/<scenario>-<time>/)"
     )

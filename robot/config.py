@@ -218,6 +218,10 @@ class UrgSection:
     #: Seconds between scans (the sensor turns at 10 scans/s).
     period_s: float = _num(0.1, 0.05, 10.0, "s")
     read_timeout_s: float = _num(0.5, 0.05, 5.0, "s")
+    #: Map with the pose graph (loop closures, the map rebuilt when one moves the robot)
+    #: when GTSAM is installed (the ``slam`` extra; 32-bit Pi OS has none): else, and when
+    #: false, every scan is matched to one growing map.
+    loop_closure: bool = True
 
 
 @dataclass(frozen=True)
@@ -259,6 +263,11 @@ class SweepSection:
     calibrate_compass: Literal["if-missing", "never"] = "if-missing"
     drive_speed: float = _num(0.5, 0.05, 1.0)
     turn_speed: float = _num(0.35, 0.05, 1.0)
+    #: Optimise the station poses with a pose graph (odometry, the compass's heading, cloud
+    #: matches between stations, loop closures on a return; GTSAM needed) and write the
+    #: cloud and path from them. Off by default: a sweep's few hits match to 5-15 cm, and the
+    #: simulated compass-aided odometry is better than that (docs/mapping.md).
+    station_graph: bool = False
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,9 @@ class Daemon:
         )
         self.gps = GpsService(robot.gps, serial, self.pose)
         self.points = PointStore()
-        self.maps = LiveMapping(mapping, (config.urg.x_m, config.urg.y_m))
+        urg = (config.urg.x_m, config.urg.y_m)
+        graphs = {"loops": config.urg.loop_closure, "station_graph": config.sweep.station_graph}
+        self.maps = LiveMapping(mapping, urg, **graphs)
         sweeper = None
         if robot.lidar is not None and robot.pan is not None and robot.tilt is not None:
             sweeper = SweepService(

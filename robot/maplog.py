@@ -12,7 +12,6 @@ trajectory.csv (the log's own timestamps, the optimised poses) and summary.json.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import sys
@@ -27,11 +26,7 @@ from services.mapping.files import write_map
 from services.mapping.grid import GridSettings
 from services.mapping.logs import LogChecks, checked, detect, read_log
 from services.mapping.mapper import Mapper
-
-
-def graph_available() -> bool:
-    """Whether GTSAM (the ``slam`` extra) is installed: it has no wheel for 32-bit Pi OS."""
-    return importlib.util.find_spec("gtsam") is not None
+from services.mapping.onboard import graph_available, trajectory_rows
 
 
 def map_log(
@@ -80,7 +75,7 @@ def map_log(
     wall = time.perf_counter() - started
     if use_graph:
         final_grid = mapper.build_map()
-        trajectory = [tuple(row) for row in mapper.trajectory().tolist()]
+        trajectory = trajectory_rows(mapper)
         seconds = mapper.stats.seconds.array()[:, 0]
         front = mapper.front
         graph = {
@@ -91,7 +86,7 @@ def map_log(
         }
     else:
         final_grid = mapper.grid
-        trajectory = mapper.trajectory.rows()
+        trajectory = trajectory_rows(mapper)
         seconds = mapper.stats.seconds_array()
         front = mapper
         graph = {}

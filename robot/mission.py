@@ -78,20 +78,24 @@ class Navigator:
         return True
 
     async def go_to(
-        self, x: float, y: float, tolerance_m: float = 0.02, timeout_s: float = 120.0
+        self, x: float, y: float, tolerance_m: float = 0.02, stall_s: float = 60.0
     ) -> bool:
-        """Turn toward the goal, then drive to it steering on the heading; False if blocked."""
+        """Turn toward the goal, then drive to it steering on the heading; False if blocked,
+        or if the robot came no 5 cm nearer in ``stall_s`` (a fixed time limit would stop a
+        slow robot on a long leg, and never stop a stuck one early)."""
         here = self.pose.latest()
         if math.hypot(x - here.x_m, y - here.y_m) <= tolerance_m:
             return True
         if not await self.turn_to(math.atan2(y - here.y_m, x - here.x_m)):
             return False
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        while loop.time() < deadline:
+        nearest, progress_at = math.inf, loop.time()
+        while loop.time() - progress_at < stall_s:
             here = self.pose.latest()
             dx, dy = x - here.x_m, y - here.y_m
             distance = math.hypot(dx, dy)
+            if distance < nearest - 0.05:
+                nearest, progress_at = distance, loop.time()
             # Along-track distance: stop when the goal is reached or passed.
             along = dx * math.cos(here.yaw_rad) + dy * math.sin(here.yaw_rad)
             if distance <= tolerance_m or along <= 0:

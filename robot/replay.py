@@ -30,8 +30,9 @@ from robot.config import Config, ConfigError, load_config
 from robot.outputs import write_files
 from robot.wiring import head_geometry, range_filter
 from services.geo import GeoAnchor
+from services.mapping.corrections import corrected_path, corrected_points, corrected_stations
 from services.mapping.mapper import Scan
-from services.mapping.onboard import RobotScanMapper, StationMapper
+from services.mapping.onboard import RobotScanMapper, StationMapper, trajectory_rows
 from services.messages import FailureKind, StepFailure, SweepPoint
 from services.odometry import DiffDriveOdometry, PoseEstimator, PoseHistory
 from services.recording import NotARecording, read_recording
@@ -82,12 +83,11 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     measured: dict[tuple[int, int, int], SweepPoint] = {}
     points: list[SweepPoint] = []
     index: dict[tuple[int, int], int] = {}
-    stations: list[tuple[float, float]] = []
     station_poses: list[tuple[float, float, float, int]] = []
     anchor: GeoAnchor | None = None
     samples = 0
     skipped = 0
-    urg_map = RobotScanMapper((cfg.urg.x_m, cfg.urg.y_m))
+    urg_map = RobotScanMapper((cfg.urg.x_m, cfg.urg.y_m), loops=cfg.urg.loop_closure)
     for item in messages[1:]:
         m = item.message
         topic = item.topic
@@ -114,6 +114,7 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                 urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
                 px, py, pyaw = (float(v) for v in m["odometry_pose"])
                 urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
+                urg_map.close_loops()  # as the daemon does, after each scan's match
             elif topic == "/sweep/step":
                 point = _point(m, history, filter_, head)
                 measured[(point.station, point.step, point.attempt)] = point
@@ -129,7 +130,6 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                     index[slot] = len(points)
                     points.append(emitted)
             elif topic == "/mission/station":
-                stations.append((float(m["x_m"]), float(m["y_m"])))
                 station_poses.append(
                     (float(m["x_m"]), float(m["y_m"]), float(m["yaw_rad"]), int(m["stamp_ns"]))
                 )
@@ -142,20 +142,23 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
     # monotonic clock) is the offset the daemon had.
     first = messages[0]
     offset_s = (first.log_time_ns - int(first.message.get("stamp_ns", first.log_time_ns))) / 1e9
-    station_map = StationMapper()
+    station_map = StationMapper(graph=cfg.sweep.station_graph)
     for number, (x, y, yaw, stamp_ns) in enumerate(station_poses, 1):
         station_points = sorted((p for p in points if p.station == number), key=lambda p: p.step)
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
     mapper = urg_map.mapper or station_map.mapper
+    corrections = station_map.corrections()
+    times_s = [stamp_ns / 1e9 for *_, stamp_ns in station_poses]
+    done = [(x, y, yaw, t) for (x, y, yaw, _), t in zip(station_poses, times_s, strict=True)]
     out_dir.mkdir(parents=True, exist_ok=True)
     written = write_files(
         out_dir,
-        points,
-        history.path(),
+        corrected_points(points, corrections),
+        corrected_path(history.path(), times_s, corrections),
         anchor,
-        stations,
+        [(x, y) for x, y, _ in corrected_stations(done, corrections)],
         mapper.grid if mapper is not None else None,
-        mapper.trajectory.rows() if mapper is not None else [],
+        trajectory_rows(mapper) if mapper is not None else [],
         offset_s,
     )
     if readback.truncated:

@@ -31,6 +31,7 @@ from robot.sim.clock import VirtualTimeLoop, VirtualTiming
 from robot.sim.robot import SIM_EPOCH, SimRobot
 from robot.sim.scenarios import Scenario, scenario
 from services.export import atomic_write, default_out_dir
+from services.mapping.corrections import corrected_points, corrected_stations
 from services.mapping.files import wall_agreement
 
 log = logging.getLogger("robotd.sim")
@@ -55,11 +56,13 @@ def sim_config(base: Config, chosen: Scenario, *, out_dir: Path, short: bool, se
         stations=tuple((x - x0, y - y0) for x, y in chosen.stations),
         face=(chosen.centre[0] - x0, chosen.centre[1] - y0),
     )
+    urg = dataclasses.replace(base.urg, enabled=True) if chosen.urg else base.urg
     return validate(
         dataclasses.replace(
             base,
             robot=RobotSection(hardware="emulated", state_dir=str(out_dir / "state")),
             sweep=sweep,
+            urg=urg,
             emulation=EmulationSection(faults=base.emulation.faults, seed=seed),
         ),
         f"scenario {chosen.name}",
@@ -231,9 +234,25 @@ def map_agreement(chosen: Scenario, sim: SimRobot, daemon: Daemon) -> dict[str, 
             abs(math.degrees(math.remainder(yaw - true.yaw_rad, 2 * math.pi))), 3
         )
         summary["ms_per_scan_median"] = round(float(np.median(urg.stats.seconds_array())) * 1e3, 3)
+        stats: Any = urg.stats
+        graph = hasattr(stats, "loops_accepted")
+        summary["mapper"] = "pose graph" if graph else "scan matcher"
+        if graph:
+            summary["keyframes"] = stats.keyframes
+            summary["loop_closures_accepted"] = stats.loops_accepted
+            summary["loop_closures_rejected"] = stats.loops_rejected
+            summary["map_rebuilds"] = stats.rebuilds
     else:
         summary["stations_matched"] = len(daemon.maps.stations.corrected)
     return summary
+
+
+def _station_graph(daemon: Daemon) -> dict[str, Any]:
+    """What the stations' pose graph did (``used`` false without GTSAM or when off)."""
+    graph = daemon.maps.stations.graph
+    if graph is None:
+        return {"used": False}
+    return {"used": True, **dataclasses.asdict(graph.stats)}
 
 
 def summarise(
@@ -247,13 +266,18 @@ def summarise(
     wall_s: float,
 ) -> dict[str, Any]:
     x0, y0 = chosen.stations[0]
-    good = [p for p in result.points if p.ok]
+    # The cloud and station poses as written: with the stations' pose graph, optimised.
+    corrections = daemon.maps.stations.corrections()
+    good = [p for p in corrected_points(result.points, corrections) if p.ok]
+    optimised = corrected_stations(result.station_poses, corrections)
     xyz = np.array([[p.x_m + x0, p.y_m + y0, p.z_m] for p in good]).reshape(-1, 3)
     ranges = np.array([p.range_m for p in good], dtype=np.float64)
     distances = chosen.world.distance_to_surfaces(xyz) if len(xyz) else np.zeros(0)
     near = ranges < 5.0
     stations = []
-    for index, (x, y, yaw, t) in enumerate(result.station_poses):
+    for index, ((ox, oy, oyaw, t), (x, y, yaw)) in enumerate(
+        zip(result.station_poses, optimised, strict=True)
+    ):
         tx, ty, tyaw = _true_pose_at(sim, t)
         stations.append(
             {
@@ -274,6 +298,11 @@ def summarise(
                 "position_error_m": round(math.hypot(x + x0 - tx, y + y0 - ty), 4),
                 "yaw_error_deg": round(
                     abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))), 3
+                ),
+                # The odometry + compass pose's errors, before the graph.
+                "odometry_position_error_m": round(math.hypot(ox + x0 - tx, oy + y0 - ty), 4),
+                "odometry_yaw_error_deg": round(
+                    abs(math.degrees(math.remainder(oyaw - tyaw, 2 * math.pi))), 3
                 ),
             }
         )
@@ -298,6 +327,7 @@ def summarise(
         "obstacle_stops": stats.get("obstacle_stops", 0),
         "compass_calibrated_at_start": result.calibrated,
         "stations": stations,
+        "station_graph": _station_graph(daemon),
         "pauses": [
             {"start_s": round(a, 3), "end_s": round(b, 3), "duration_s": round(b - a, 3)}
             for a, b in result.pauses

@@ -14,6 +14,10 @@ topic                       schema                  what
 ``/robotd/camera``          foxglove.CompressedImage  JPEG with motion boxes, throttled
 ``/robotd/status``          JSON                    sweep progress, health, pauses
 ``/robotd/log``             foxglove.Log            robotd's log lines
+``/robotd/cloud``           foxglove.PointCloud     the whole cloud, after each station
+``/robotd/map``             foxglove.Grid           the 2D occupancy map (0-100, 255 unknown)
+``/robotd/map_pose``        foxglove.PoseInFrame    the robot's pose on that map
+``/robotd/map_path``        foxglove.PosesInFrame   the map's path (the pose graph's, optimised)
 ==========================  ======================  =========================================
 
 The SDK copies each message into a bounded per-viewer outbox (``[stream] backlog_messages``)
@@ -51,6 +55,7 @@ from foxglove.channels import (
     LogChannel,
     PointCloudChannel,
     PoseInFrameChannel,
+    PosesInFrameChannel,
 )
 from foxglove.messages import (
     CompressedImage,
@@ -65,6 +70,7 @@ from foxglove.messages import (
     PointCloud,
     Pose,
     PoseInFrame,
+    PosesInFrame,
     Quaternion,
     Timestamp,
     Vector2,
@@ -203,6 +209,7 @@ class LiveStream:
         self.logs = LogChannel("/robotd/log", context=ctx)
         self.map = GridChannel("/robotd/map", context=ctx)
         self.map_pose = PoseInFrameChannel("/robotd/map_pose", context=ctx)
+        self.map_path = PosesInFrameChannel("/robotd/map_path", context=ctx)
         self.status = foxglove.Channel("/robotd/status", schema=STATUS_SCHEMA, context=ctx)
         self.handler = _LogQueue()
         logging.getLogger().addHandler(self.handler)
@@ -277,6 +284,19 @@ class LiveStream:
         )
         self.map_pose.log(
             PoseInFrame(timestamp=stamp, frame_id="world", pose=_planar_pose(*pose)),
+            log_time=stamp_ns,
+        )
+
+    def publish_map_path(self, poses: Sequence[tuple[float, float, float]], stamp_ns: int) -> None:
+        """The map's path (x, y, yaw per scan, oldest first; with the pose graph, as optimised
+        now: a loop closure moves the old part too) as foxglove.PosesInFrame."""
+        stamp_ns = self.time.epoch_ns(stamp_ns)
+        self.map_path.log(
+            PosesInFrame(
+                timestamp=_stamp(stamp_ns),
+                frame_id="world",
+                poses=[_planar_pose(*p) for p in poses],
+            ),
             log_time=stamp_ns,
         )
 

@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from robot.maplog import graph_available, map_log
+from robot.maplog import map_log
 from services.mapping.logs import LogChecks, LogFormatError, checked, read_log
+from services.mapping.onboard import graph_available
 
 DATA = Path(__file__).parent / "data"
 SCANS = 300  # fr079's first 300 scans: 64 s, about 20 m of driving

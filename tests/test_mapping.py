@@ -14,7 +14,7 @@ from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel, lateral_inhibition
 from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
-from services.mapping.mapper import Mapper, Scan, compose, relative
+from services.mapping.mapper import Mapper, Scan, compose, insert_scan, relative
 
 #: The real recordings carried with the project (tests/data/README.md: origins, licences).
 DATA = Path(__file__).resolve().parent / "data"
@@ -74,6 +74,25 @@ def test_window_update_equals_whole_grid(field: str) -> None:
     whole.refilter()
     for level, (windowed, full) in enumerate(zip(grid.pyramid, whole.pyramid, strict=True)):
         np.testing.assert_allclose(windowed, full, atol=1e-6, err_msg=f"level {level}")
+
+
+@pytest.mark.parametrize("field", ["endpoints", "occupancy"])
+def test_a_deferred_filter_gives_the_map_that_filtering_every_update_gives(field: str) -> None:
+    """What the pose graph's map rebuild relies on: the filter once at the end, the same map."""
+    settings = GridSettings(field=field)  # type: ignore[arg-type]
+    mapper = Mapper(settings, start=POSE)
+    scans = [(mapper.points(s), mapper.add(s)) for s in room_scans(6)]
+    every, once = OccupancyGrid(settings), OccupancyGrid(settings)
+    with once.deferred_filter():
+        for (pts, ranges), pose in scans:
+            insert_scan(once, pts, ranges, pose, (0.0, 0.0))
+            assert not once.pyramid[0].any()  # nothing filtered yet
+    for (pts, ranges), pose in scans:
+        insert_scan(every, pts, ranges, pose, (0.0, 0.0))
+    np.testing.assert_array_equal(once.evidence, every.evidence)
+    np.testing.assert_allclose(once.inhibited, every.inhibited, atol=1e-6)
+    for level, (a, b) in enumerate(zip(once.pyramid, every.pyramid, strict=True)):
+        np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"level {level}")
 
 
 def test_grid_grows_and_keeps_what_it_had() -> None:

@@ -7,6 +7,8 @@
 * ``trees``: Toda experiment 3: a 10 x 6 m garden behind a low fence with three trees
   swaying in about 1 m/s of wind, their low leaves a noisy layer around each trunk.
 * ``hall``: a 25 x 20 m (500 m²) hall with a grid of pillars, like Açıkel & Gökçen's mosque.
+* ``hall-loop``: the same hall, driven once round two of its pillars (35 m) with a URG on,
+  back to the first station: the pose graph closes the loop (the summary counts closures).
 * ``yard``: an outdoor area 40 m across with a GPS origin (Açıkel & Gökçen's outdoor claim).
 
 Every scenario gives a sweep pattern sized for the simulator; ``short=True`` gives the
@@ -15,6 +17,7 @@ coarse pattern CI runs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -51,6 +54,8 @@ class Scenario:
     gps_cold_start_s: float = 8.0
     description: str = ""
     extras: dict[str, float] = field(default_factory=dict)
+    #: The robot carries a URG-04LX, mapped live with every scan.
+    urg: bool = False
 
     def station_yaw(self, index: int) -> float:
         """Yaw (radians, counter-clockwise from east) facing the centre from station ``index``."""
@@ -185,6 +190,24 @@ def _hall(seed: int) -> Scenario:
     )
 
 
+def _hall_loop(seed: int) -> Scenario:
+    hall = _hall(seed)
+    # Round the pillars at (5, 5) and (10, 5) and back, 2.2 m clear of every pillar, so a
+    # 5.6 m URG sees pillars or a wall on every leg.
+    stations = [(2.5, 2.5), (12.5, 2.5), (12.5, 10.0), (2.5, 10.0), (2.5, 2.5)]
+    return dataclasses.replace(
+        hall,
+        name="hall-loop",
+        stations=stations,
+        # Dense in pan, a few rows near level: what matching one station's cloud to
+        # another's needs (the hall's own pattern leaves 10-30 hits within 10 m).
+        pattern=Pattern(-90, 90, 2.0, 0, 30, 5.0, 10),
+        short_pattern=Pattern(-90, 90, 4.0, 0, 30, 15.0, 3),
+        urg=True,
+        description="the hall driven once round two pillars (35 m) with a URG, back to the start",
+    )
+
+
 def _yard(seed: int) -> Scenario:
     world = World(seed=seed)
     world.add([], [Slab(-30, 30, -30, 30, 0.0)])
@@ -214,7 +237,9 @@ def _yard(seed: int) -> Scenario:
     )
 
 
-SCENARIOS = {"room": _room, "trees": _trees, "hall": _hall, "yard": _yard}
+SCENARIOS = {
+    "room": _room, "trees": _trees, "hall": _hall, "hall-loop": _hall_loop, "yard": _yard
+}  # fmt: skip
 
 
 def scenario(name: str, seed: int = 0) -> Scenario:

@@ -6,6 +6,10 @@ row 0 is the southern edge (the ROS map_server convention for ``origin``; the PG
 rows). The grid grows in whole blocks when a scan reaches past its edge, unless a fixed extent
 is configured, in which case what falls outside is dropped and counted.
 
+Why one module: the layers below are one state, updated together window by window (the
+evidence, its Eq. 1 image, the endpoint density and the matching pyramid); apart, each
+part would reach into the others' arrays.
+
 Layers:
 
 * ``evidence``: clamped log-odds per cell, the sum of every scan's hits and misses (OctoMap's
@@ -15,11 +19,12 @@ Layers:
   neighbours -1/20) applied to ``evidence`` after every update. This is the occupancy map
   that is published and saved.
 * ``hits``: the density of beam endpoints, and ``pyramid``, what the matcher aligns scans to
-  at full, half and quarter resolution (see "What the matcher aligns to" below).
+  at full, half and quarter resolution (see "What the matcher aligns to" below). A rebuild
+  from many scans can defer both filters to its end (:meth:`OccupancyGrid.deferred_filter`).
 
-Why the kernel acts on log-odds and why its output is not fed back into ``evidence``.
-The kernel's gain on a uniform patch is
-1 - 8/20 = 0.6. On log-odds, 0 (unknown) is a fixed point, free and occupied keep their sign,
+Why the kernel acts on log-odds and why its output is not fed back into ``evidence``. The
+kernel's gain on a uniform patch is 1 - 8/20 = 0.6. On log-odds, 0 (unknown) is a fixed
+point, free and occupied keep their sign,
 and a cell's value is lowered by the evidence of its neighbours: a wall one cell thick
 keeps most of its value while the cells beside it, with occupied neighbours on one side,
 are pushed toward free; the wall band becomes one cell thin (Fig. 1c of the paper).
@@ -52,7 +57,9 @@ not stop the creep by itself.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -139,6 +146,7 @@ class OccupancyGrid:
         self._dilate = np.ones((2 * _NORMALISE + 1, 2 * _NORMALISE + 1), dtype=np.uint8)
         self.dropped_beams = 0
         self.updates = 0
+        self._deferred = False
         ext = self.settings.extent
         if ext is None:
             self.origin = (-4.0, -4.0)
@@ -196,7 +204,8 @@ class OccupancyGrid:
         self._allocate(*evidence.shape)
         self.evidence = evidence
         self.hits = hits
-        self._refresh(0, 0, *self.shape)
+        if not self._deferred:
+            self._refresh(0, 0, *self.shape)
 
     # ------------------------------------------------------------------ coordinates
 
@@ -277,8 +286,20 @@ class OccupancyGrid:
             self.evidence = lateral_inhibition(self.evidence, self.kernel)
             np.clip(self.evidence, s.clamp_min, s.clamp_max, out=self.evidence)
             self._refresh(0, 0, rows, cols)
-        else:
+        elif not self._deferred:
             self._refresh(r0, c0, r1, c1)
+
+    @contextlib.contextmanager
+    def deferred_filter(self) -> Iterator[None]:
+        """Updates inside add evidence only; Eq. 1 and the pyramid follow once, on the whole
+        grid: the same map (to float rounding), twice as fast, for rebuilding a map."""
+        self._deferred = self.settings.inhibition != "recurrent"  # that one changes evidence
+        try:
+            yield
+        finally:
+            self._deferred, deferred = False, self._deferred
+            if deferred:
+                self.refilter()
 
     def _splat_hits(self, cells: Array, r0: int, c0: int, r1: int, c1: int) -> None:
         """Add each endpoint to the hit layer split bilinearly over the four nearest cell

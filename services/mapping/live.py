@@ -5,7 +5,11 @@ Every call into a mapper runs on the ``mapping`` worker: a match takes milliseco
 when the grid grows or a station's ring is matched), so it never runs on the event loop, and
 one thread owns the maps (the pictures and the published grid are taken from them there
 too). The maps go to the live stream: the ring's after each station, the URG's once a
-second.
+second and at once after a loop closure, each with its path (the graph's optimised one).
+
+With the pose graph, a keyframe's loop search (and the map's rebuild after a closure that
+moved the robot) is a call of its own on the worker, after the scan's match: the event
+loop never waits for it, and the URG's next scan is read when it returns.
 """
 
 from __future__ import annotations
@@ -20,8 +24,8 @@ from drivers.errors import SensorError
 from drivers.urg import Urg04lx
 from services.mapping.files import occupancy_percent
 from services.mapping.grid import OccupancyGrid
-from services.mapping.mapper import Mapper, Pose, Scan
-from services.mapping.onboard import RobotScanMapper, StationMapper
+from services.mapping.mapper import Pose, Scan
+from services.mapping.onboard import RobotScanMapper, StationMapper, trajectory_rows
 from services.messages import SweepPoint
 from services.pose import PoseService
 from services.recording import NullRecorder, RawRecorder
@@ -31,6 +35,8 @@ log = logging.getLogger("robotd.daemon")
 
 #: How often the URG's map goes to the viewers, seconds.
 URG_MAP_PUBLISH_S = 1.0
+#: The most poses of the map's path sent with it (evenly thinned, newest kept).
+PATH_POSES = 2000
 
 
 class MapSink(Protocol):
@@ -45,26 +51,39 @@ class MapSink(Protocol):
         stamp_ns: int,
     ) -> None: ...
 
+    def publish_map_path(self, poses: Sequence[Pose], stamp_ns: int) -> None: ...
+
 
 class LiveMapping:
     """The robot's two 2D maps and the worker they live on.
 
     :param mapping: the worker every mapper call runs on (inline in the simulator).
     :param urg_offset_m: the URG's position on the robot, (x forward, y left), metres.
+    :param loops: map the URG with the pose graph, if GTSAM is installed.
+    :param station_graph: optimise the station poses with a pose graph, likewise.
     """
 
-    def __init__(self, mapping: DeviceWorker, urg_offset_m: tuple[float, float]) -> None:
+    def __init__(
+        self,
+        mapping: DeviceWorker,
+        urg_offset_m: tuple[float, float],
+        *,
+        loops: bool = False,
+        station_graph: bool = False,
+    ) -> None:
         self.worker = mapping
-        #: The 2D map of the sweep's horizontal ring, matched station by station.
-        self.stations = StationMapper()
+        #: The 2D map of the sweep's horizontal ring, matched station by station (and the
+        #: stations' pose graph, with ``station_graph``).
+        self.stations = StationMapper(graph=station_graph)
         #: The 2D map of the URG-04LX, matched with every scan (when there is one).
-        self.urg = RobotScanMapper(urg_offset_m)
+        self.urg = RobotScanMapper(urg_offset_m, loops=loops)
         self.urg_failures = 0
         self.recorder: RawRecorder = NullRecorder()
         self.stream: MapSink | None = None
+        self._next_publish_ns = 0
 
     @property
-    def mapper(self) -> Mapper | None:
+    def mapper(self) -> Any:
         """The map the outputs show: the URG's when there is one, else the ring's."""
         return self.urg.mapper or self.stations.mapper
 
@@ -73,13 +92,23 @@ class LiveMapping:
         mapper = self.mapper
         if mapper is None:
             return None, []
-        return await self.worker.call(lambda: (mapper.grid.snapshot(), mapper.trajectory.rows()))
+        return await self.worker.call(lambda: (mapper.grid.snapshot(), trajectory_rows(mapper)))
 
-    async def _publish(self, grid: OccupancyGrid, pose: Pose, stamp_ns: int) -> None:
-        """The map (read on its worker) and the matched pose to the viewers, if any."""
+    async def station_corrections(self) -> dict[int, Pose]:
+        """Per station, the pose graph's correction of its pose (taken on the worker)."""
+        return await self.worker.call(self.stations.corrections)
+
+    async def _publish(
+        self, grid: OccupancyGrid, pose: Pose, stamp_ns: int, mapper: Any = None
+    ) -> None:
+        """The map and ``mapper``'s path (read on their worker) and the matched pose to the
+        viewers, if any."""
         if self.stream is not None:
             cells = await self.worker.call(occupancy_percent, grid)
             self.stream.publish_map(cells, grid.origin, grid.resolution, pose, stamp_ns)
+            if mapper is not None:
+                path = await self.worker.call(_thinned_path, mapper)
+                self.stream.publish_map_path(path, stamp_ns)
 
     async def add_station(self, points: Sequence[SweepPoint], pose: Pose, stamp_ns: int) -> None:
         """Match a station's ring into the map; log the correction, stream the map."""
@@ -100,6 +129,33 @@ class LiveMapping:
         # Stamped when sent: the map as it stands now (the station's time is in the log).
         await self._publish(grid, corrected, int(asyncio.get_running_loop().time() * 1e9))
 
+    def _close_loops(self) -> tuple[int, int, int, int] | None:
+        """The URG map's due loop search (on the worker): (closures now, accepted in all,
+        rejected in all, map rebuilds) when it closed a loop, else None."""
+        closed = self.urg.close_loops()
+        mapper = self.urg.mapper
+        if not closed or mapper is None:
+            return None
+        st: Any = mapper.stats  # the pose graph's (only it closes loops)
+        return closed, st.loops_accepted, st.loops_rejected, st.rebuilds
+
+    async def map_urg_scan(self, scan: Scan, odometry: Pose, stamp_ns: int) -> Pose:
+        """One URG scan, taken at the odometry + compass pose ``odometry``, into its map (on
+        the worker), then the due loop search as a call of its own; the map and its path
+        to the viewers once a second, and at once after a closure. The scan's map pose."""
+        corrected = await self.worker.call(self.urg.add, scan, odometry)
+        if self.urg.loop_due:
+            stats = await self.worker.call(self._close_loops)
+            if stats is not None:
+                corrected = self.urg.pose or corrected
+                log.info("map loop closed closures=%d total=%d rejected=%d rebuilds=%d", *stats)
+                self._next_publish_ns = stamp_ns  # the corrected map and path, at once
+        grid = self.urg.grid
+        if grid is not None and stamp_ns >= self._next_publish_ns:
+            await self._publish(grid, corrected, stamp_ns, self.urg.mapper)
+            self._next_publish_ns = stamp_ns + int(URG_MAP_PUBLISH_S * 1e9)
+        return corrected
+
     async def follow_urg(
         self,
         urg: Urg04lx,
@@ -113,7 +169,6 @@ class LiveMapping:
         set: scans before the compass is calibrated would leave ghost walls."""
         loop = asyncio.get_running_loop()
         await heading_trusted.wait()
-        next_publish = 0.0
         params = urg.parameters
         while True:
             try:
@@ -137,11 +192,15 @@ class LiveMapping:
                     "odometry_pose": list(odometry),
                 },
             )
-            corrected = await self.worker.call(
-                self.urg.add, Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), odometry
+            await self.map_urg_scan(
+                Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), odometry, stamp_ns
             )
-            grid = self.urg.grid
-            if grid is not None and now >= next_publish:
-                await self._publish(grid, corrected, int(now * 1e9))
-                next_publish = now + URG_MAP_PUBLISH_S
             await asyncio.sleep(period_s)
+
+
+def _thinned_path(mapper: Any) -> list[Pose]:
+    """``mapper``'s path as (x, y, yaw), at most :data:`PATH_POSES` of them, the newest last."""
+    rows = trajectory_rows(mapper)
+    step = max(1, -(-len(rows) // PATH_POSES))
+    kept = rows[::-1][::step][::-1]
+    return [(float(r[1]), float(r[2]), float(r[3])) for r in kept]

@@ -6,8 +6,9 @@ readings, so both give the same maps.
 
 from __future__ import annotations
 
+import importlib.util
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -15,6 +16,10 @@ from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.mapper import Mapper, Pose, Scan, relative
 from services.mapping.matcher import MatchSettings
 from services.mapping.wheels import WheelSettings
+
+if TYPE_CHECKING:
+    from services.mapping.slam import SlamMapper
+    from services.mapping.stations import StationGraph
 
 #: Matching on the robot, where the odometry + compass pose is the first guess and within a
 #: degree: no heading search (in a sparse ring, or with a person walking through a scan, it
@@ -25,6 +30,18 @@ ROBOT_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=400.0, prior_weight_
 #: odometry is computed (services/odometry.py) and the compass holds its heading, so the
 #: matcher takes it as it is (a constant-velocity guess cannot beat it).
 ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
+
+
+def graph_available() -> bool:
+    """Whether GTSAM (the ``slam`` extra) is installed: it has no wheel for 32-bit Pi OS."""
+    return importlib.util.find_spec("gtsam") is not None
+
+
+def trajectory_rows(mapper: Mapper | SlamMapper) -> list[tuple[float, ...]]:
+    """(time_s, x, y, yaw) of every scan mapped (the graph's: on its optimised keyframes)."""
+    if isinstance(mapper, Mapper):
+        return mapper.trajectory.rows()
+    return [tuple(row) for row in mapper.trajectory().tolist()]
 
 
 class StationMapper:
@@ -40,8 +57,16 @@ class StationMapper:
     station pose. Replay runs the same class on the same points.
     """
 
-    def __init__(self, grid: GridSettings | None = None, *, max_tilt_deg: float = 5.0) -> None:
+    def __init__(
+        self, grid: GridSettings | None = None, *, max_tilt_deg: float = 5.0, graph: bool = False
+    ) -> None:
         self.mapper: Mapper | None = None
+        #: The stations' pose graph (with ``graph`` and GTSAM installed).
+        self.graph: StationGraph | None = None
+        if graph and graph_available():
+            from services.mapping.stations import StationGraph
+
+            self.graph = StationGraph()
         #: Why the last station gave no map ("" when it did).
         self.why_not = ""
         self.grid_settings = grid
@@ -53,10 +78,17 @@ class StationMapper:
     def grid(self) -> OccupancyGrid | None:
         return None if self.mapper is None else self.mapper.grid
 
+    def corrections(self) -> dict[int, Pose]:
+        """Per station (1-based): the move from its odometry pose to the graph's optimised
+        one; empty without the graph."""
+        return {} if self.graph is None else self.graph.corrections()
+
     def add_station(self, points: Any, pose: Pose, time_s: float = 0.0) -> Pose | None:
         """Map the ring of one station's points taken at ``pose`` (x, y, yaw); the matched
         pose, or None (``why_not`` says why) when there is no ring or it has fewer than 10
-        returns."""
+        returns. With the graph, the station joins it first, ring or not."""
+        if self.graph is not None:
+            self.graph.add(points, pose)
         tilts = {p.tilt_deg for p in points}
         level = min(tilts, key=abs, default=None)
         if level is None or abs(level) > self.max_tilt_deg:
@@ -90,17 +122,41 @@ class StationMapper:
 class RobotScanMapper:
     """A 2D lidar on the moving robot (the URG-04LX): every scan matched to its map with the
     odometry + compass pose as the first guess. The daemon runs it live, replay on the
-    recorded scans and poses, so both give the same map."""
+    recorded scans and poses, so both give the same map.
+
+    With ``loops`` (and GTSAM installed), the map is the pose graph's
+    (:class:`~services.mapping.slam.SlamMapper`): its loop search is left for
+    :meth:`close_loops`, which the daemon runs as a call of its own on the mapping worker.
+    """
 
     #: Largest turn between two scans (0.1 s apart) that still goes into the map, degrees:
     #: while the robot turns fast a scan smears (the pose lags the body by up to one 20 ms
     #: pose update: 1.2 deg at 60 deg/s), so it is matched but kept out of the map.
     max_turn_deg = 1.5
 
-    def __init__(self, sensor_offset: tuple[float, float] = (0.0, 0.0)) -> None:
+    def __init__(
+        self, sensor_offset: tuple[float, float] = (0.0, 0.0), *, loops: bool = False
+    ) -> None:
         self.sensor_offset = sensor_offset
-        self.mapper: Mapper | None = None
+        self.loops = loops and graph_available()
+        self.mapper: Mapper | SlamMapper | None = None
         self.last_pose: Pose | None = None
+
+    @property
+    def pose(self) -> Pose | None:
+        """The newest scan's matched (with the graph: optimised) pose; None before one."""
+        return None if self.mapper is None else self.mapper.pose
+
+    @property
+    def loop_due(self) -> bool:
+        """Whether a loop search is waiting for :meth:`close_loops`."""
+        return getattr(self.mapper, "loop_due", None) is not None
+
+    def close_loops(self) -> int:
+        """The due loop search (pose graph only); the closures accepted."""
+        if self.mapper is None or isinstance(self.mapper, Mapper):
+            return 0
+        return self.mapper.close_loops()
 
     @property
     def grid(self) -> OccupancyGrid | None:
@@ -109,9 +165,18 @@ class RobotScanMapper:
     def add(self, scan: Scan, pose: Pose) -> Pose:
         """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
         if self.mapper is None or self.last_pose is None:
-            self.mapper = Mapper(
-                match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset, wheels=ROBOT_WHEELS
-            )
+            if self.loops:
+                from services.mapping.slam import SlamMapper
+
+                self.mapper = SlamMapper(
+                    match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    wheels=ROBOT_WHEELS, defer_loops=True,
+                )  # fmt: skip
+            else:
+                self.mapper = Mapper(
+                    match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    wheels=ROBOT_WHEELS,
+                )  # fmt: skip
             odometry = None
         else:
             odometry = relative(self.last_pose, pose)

@@ -16,6 +16,7 @@ from the optimised keyframes. Every scan's pose is kept relative to its keyframe
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -27,8 +28,10 @@ import numpy as np
 
 from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
+from services.mapping.loops import FrozenField, LoopSearch, Submap, share_inside
 from services.mapping.mapper import Mapper, Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
+from services.mapping.wheels import WheelSettings
 
 Array = np.ndarray[Any, Any]
 
@@ -70,44 +73,20 @@ class SlamSettings:
     #: The front end's map is rebuilt when a closure moves the robot more than this.
     rebuild_m: float = 0.05
     rebuild_deg: float = 0.5
+    #: Keyframe scans kept for rebuilding the map: beyond, the oldest goes into a retired
+    #: map at its pose of then, and only newer keyframes move with later closures (memory
+    #: stays bounded on a robot that drives for days: 5,000 URG scans are 80 MB).
+    max_keyframe_scans: int = 5000
+    #: Finished submaps kept for the loop search (a URG's is a few hundred kB); beyond, the
+    #: oldest are dropped, and the places only they mapped are no longer recognised.
+    max_submaps: int = 400
+    #: Scan poses kept for the trajectory (thinned beyond, :class:`Thinned`).
+    max_scan_poses: int = 50_000
 
-
-@dataclass
-class FrozenField:
-    """A finished submap's matching pyramid, cropped to what it saw, in float16: the grid's
-    other layers (evidence, the inhibited map, the endpoint counts) are no longer needed, and
-    a SICK's 40 m beams make a submap's grid tens of megabytes."""
-
-    levels: int
-    pyramid: list[Array]
-    resolution: float
-    origin: tuple[float, float]
-
-    @classmethod
-    def of(cls, grid: OccupancyGrid) -> FrozenField:
-        step = 1 << (grid.levels - 1)
-        rows, cols = np.nonzero(grid.pyramid[0])
-        if not len(rows):
-            return cls(grid.levels, [p.astype(np.float16) for p in grid.pyramid],
-                       grid.resolution, grid.origin)  # fmt: skip
-        # Crop on whole coarsest cells, one of margin, so every level stays aligned.
-        r0 = max(0, (int(rows.min()) // step - 1) * step)
-        c0 = max(0, (int(cols.min()) // step - 1) * step)
-        r1 = (int(rows.max()) // step + 2) * step
-        c1 = (int(cols.max()) // step + 2) * step
-        pyramid = [
-            np.ascontiguousarray(p[r0 >> k : r1 >> k, c0 >> k : c1 >> k], dtype=np.float16)
-            for k, p in enumerate(grid.pyramid)
-        ]
-        origin = (grid.origin[0] + c0 * grid.resolution, grid.origin[1] + r0 * grid.resolution)
-        return cls(grid.levels, pyramid, grid.resolution, origin)
-
-
-@dataclass
-class Submap:
-    anchor: int  # the keyframe whose frame the grid is in
-    grid: OccupancyGrid | FrozenField
-    keyframes: list[int] = field(default_factory=list)
+    def __post_init__(self) -> None:
+        for name in ("max_keyframe_scans", "max_submaps", "max_scan_poses"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name}: expected at least 2, got {getattr(self, name)}")
 
 
 @dataclass
@@ -119,9 +98,16 @@ class SlamStats:
     rebuilds: int = 0
     seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
 
+    def seconds_array(self) -> Array:
+        return self.seconds.array()[:, 0]
+
 
 class SlamMapper:
-    """``add`` one scan at a time (with the odometry increment since the last, if any)."""
+    """``add`` one scan at a time (with the odometry increment since the last, if any).
+
+    With ``defer_loops``, the loop search a keyframe is due is left for :meth:`close_loops`
+    (the daemon calls it as its own call on the mapping worker, after the scan's).
+    """
 
     def __init__(
         self,
@@ -131,15 +117,25 @@ class SlamMapper:
         *,
         start: Pose = (0.0, 0.0, 0.0),
         sensor_offset: tuple[float, float] = (0.0, 0.0),
+        wheels: WheelSettings | None = None,
+        defer_loops: bool = False,
     ) -> None:
         self.grid_settings = grid or GridSettings()
         self.settings = settings or SlamSettings()
         #: The front end: robotd map's own mapper, every scan against one growing map.
-        self.front = Mapper(self.grid_settings, match, start=start, sensor_offset=sensor_offset)
+        self.front = Mapper(
+            self.grid_settings, match, start=start, sensor_offset=sensor_offset, wheels=wheels
+        )
         self.refiner = ScanMatcher(
             MatchSettings(search_deg=0.0)
             if match is None
             else dataclasses.replace(match, search_deg=0.0)
+        )
+        self.loop_search = LoopSearch(
+            self.refiner,
+            window_m=self.settings.loop_window_m,
+            window_deg=self.settings.loop_window_deg,
+            step_deg=self.settings.loop_step_deg,
         )
         self.sensor_offset = sensor_offset
         self.stats = SlamStats()
@@ -148,35 +144,49 @@ class SlamMapper:
         self.estimates: list[Pose] = []
         self.front_poses: list[Pose] = []
         #: Keyframe scans (base-frame points and ranges), for submaps and the final map.
-        self.keyframe_points: list[tuple[Array, Array]] = []
+        #: None once retired into ``retired`` (``max_keyframe_scans``).
+        self.keyframe_points: list[tuple[Array, Array] | None] = []
+        self.retired: OccupancyGrid | None = None
+        self._kept_from = 0  # the oldest keyframe whose scan is kept
         #: Each keyframe's score against its own submap (for judging a closure's).
         self.keyframe_scores: list[float] = []
         self.submaps: list[Submap] = []
         #: Per scan: time, its keyframe and its pose in that keyframe's frame.
-        self.scan_poses: list[tuple[float, int, Pose]] = []
+        self.scan_poses = Thinned(5, self.settings.max_scan_poses)
         self._odometry_since: Pose = (0.0, 0.0, 0.0)
+        self._newest: Pose = (0.0, 0.0, 0.0)  # the newest scan in its keyframe's frame
+        self.defer_loops = defer_loops
+        #: The keyframe whose loop search is due (deferred), if any.
+        self.loop_due: int | None = None
 
     @property
     def pose(self) -> Pose:
         """The newest scan's pose in the optimised frame."""
-        if not self.scan_poses:
+        if not self.estimates:
             return self.front.pose
-        _, k, rel = self.scan_poses[-1]
-        return compose(self.estimates[k], rel)
+        return compose(self.estimates[-1], self._newest)
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
         return base_points(scan, self.sensor_offset)
 
-    def add(self, scan: Scan, odometry: Pose | None = None) -> Pose:
+    @property
+    def grid(self) -> OccupancyGrid:
+        """The map: the front end's, rebuilt from the optimised keyframes after a closure
+        that moved the robot."""
+        return self.front.grid
+
+    def add(self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True) -> Pose:
+        """Map ``scan`` (``odometry``: the increment since the last scan; ``insert`` False:
+        matched, not put into the map, as :meth:`Mapper.add`); the scan's optimised pose."""
         started = time.perf_counter()
-        front = self.front.add(scan, odometry)
+        front = self.front.add(scan, odometry, insert=insert)
         st = self.settings
         if odometry is not None and st.odometry_edges:
             corrected = self.front.wheels.correct(odometry)
             self._odometry_since = compose(self._odometry_since, corrected)
         if not self.front_poses:
             self._new_keyframe(scan, front, odometry_edge=False)
-        else:
+        elif insert:  # a scan kept out of the map (smeared while turning) is no keyframe
             moved = relative(self.front_poses[-1], front)
             if (
                 math.hypot(moved[0], moved[1]) >= st.keyframe_m
@@ -186,7 +196,8 @@ class SlamMapper:
                     scan, front, odometry_edge=odometry is not None and st.odometry_edges
                 )
         k = len(self.estimates) - 1
-        self.scan_poses.append((scan.time_s, k, relative(self.front_poses[k], self.front.pose)))
+        self._newest = relative(self.front_poses[k], self.front.pose)
+        self.scan_poses.append(scan.time_s, k, *self._newest)
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
         return self.pose
@@ -226,10 +237,14 @@ class SlamMapper:
         self.estimates.append(self._estimate(k))
         self.front_poses.append(front)
         self.keyframe_points.append((pts, ranges))
+        if k + 1 - self._kept_from > st.max_keyframe_scans:
+            self._retire()
         self.stats.keyframes += 1
         # Submaps: a new one every half submap; each keyframe goes into the two newest.
         if not self.submaps or len(self.submaps[-1].keyframes) >= st.submap_keyframes // 2:
             self.submaps.append(Submap(k, OccupancyGrid(self.grid_settings)))
+            if len(self.submaps) > st.max_submaps:
+                del self.submaps[0]
         own = self.submaps[-2] if len(self.submaps) > 1 else self.submaps[-1]
         score = 0.0
         if own.keyframes and len(pts) >= 10:
@@ -242,7 +257,19 @@ class SlamMapper:
             elif isinstance(submap.grid, OccupancyGrid):
                 submap.grid = FrozenField.of(submap.grid)
         if k % st.loop_every == 0 and k > 0:
-            self._close_loops(k)
+            if self.defer_loops:
+                self.loop_due = k
+            else:
+                self._close_loops(k)
+
+    def close_loops(self) -> int:
+        """Run the deferred loop search, if one is due; the closures it accepted."""
+        if self.loop_due is None:
+            return 0
+        k, self.loop_due = self.loop_due, None
+        before = self.stats.loops_accepted
+        self._close_loops(k)
+        return self.stats.loops_accepted - before
 
     def _estimate(self, k: int) -> Pose:
         p = self.isam.calculateEstimatePose2(k)
@@ -250,7 +277,7 @@ class SlamMapper:
 
     def _insert(self, submap: Submap, k: int) -> None:
         assert isinstance(submap.grid, OccupancyGrid)  # only unfinished submaps grow
-        pts, ranges = self.keyframe_points[k]
+        pts, ranges = self._scan(k)
         local = relative(self.estimates[submap.anchor], self.estimates[k])
         insert_scan(submap.grid, pts, ranges, local, self.sensor_offset)
         submap.keyframes.append(k)
@@ -260,7 +287,7 @@ class SlamMapper:
     def _close_loops(self, k: int) -> None:
         st = self.settings
         here = self.estimates[k]
-        pts, _ = self.keyframe_points[k]
+        pts, _ = self._scan(k)
         if len(pts) < 20:
             return
         candidates = []
@@ -278,7 +305,7 @@ class SlamMapper:
         for _, submap in candidates[: st.loop_candidates]:
             anchor = self.estimates[submap.anchor]
             guess = relative(anchor, here)
-            if self._inside(submap.grid, pts, guess) < st.loop_min_inside:
+            if share_inside(submap.grid, pts, guess) < st.loop_min_inside:
                 continue  # the scan sees mostly what this submap never saw: not a candidate
             found = self._search(submap.grid, pts, guess, self.keyframe_scores[k])
             if found is None:
@@ -323,76 +350,49 @@ class SlamMapper:
             self.front_poses = list(self.estimates)
             self.front.relocate(corrected, self.build_map())
 
-    @staticmethod
-    def _inside(grid: MatchField, pts: Array, guess: Pose) -> float:
-        """The share of ``pts`` at ``guess`` (submap frame) that fall on the submap's field."""
-        c, s = math.cos(guess[2]), math.sin(guess[2])
-        wx = c * pts[:, 0] - s * pts[:, 1] + guess[0] - grid.origin[0]
-        wy = s * pts[:, 0] + c * pts[:, 1] + guess[1] - grid.origin[1]
-        rows, cols = grid.pyramid[0].shape
-        inside = (wx >= 0) & (wy >= 0) & (wx < cols * grid.resolution)
-        inside &= wy < rows * grid.resolution
-        return float(inside.mean()) if len(pts) else 0.0
-
     def _search(
         self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0
     ) -> Pose | None:
-        """``pts`` matched around ``guess`` (submap frame): refined from the guess, and when
-        that does not fit, by a correlative search; the pose if it scores
-        ``loop_score_share`` of ``own_score`` and at least ``loop_min_score``."""
+        """``pts`` matched around ``guess`` (submap frame) by :class:`LoopSearch`: the pose if
+        it scores ``loop_score_share`` of ``own_score`` and at least ``loop_min_score``."""
         st = self.settings
-        needed = max(st.loop_min_score, st.loop_score_share * own_score)
-        # Most revisits are small corrections (the front end matched the old map already):
-        # one refinement settles them, and the search is for the robot that drifted.
-        direct = self.refiner.match(grid, pts, guess)
-        if direct.score >= needed:
-            return direct.pose
-        level = grid.levels - 1
-        cell = grid.resolution * (1 << level)
-        field_ = grid.pyramid[level]
-        sub = pts[:: max(1, len(pts) // 120)]
-        n = int(st.loop_window_m / cell)
-        offsets = np.arange(-n, n + 1) * cell
-        ox, oy = np.meshgrid(offsets, offsets)
-        ox, oy = ox.ravel(), oy.ravel()
-        best: list[tuple[float, Pose]] = []
-        rows, cols = field_.shape
-        headings = np.radians(
-            np.arange(-st.loop_window_deg, st.loop_window_deg + 1e-9, st.loop_step_deg)
+        return self.loop_search.find(
+            grid, pts, guess, max(st.loop_min_score, st.loop_score_share * own_score)
         )
-        for dth in headings:
-            th = guess[2] + dth
-            c, s = math.cos(th), math.sin(th)
-            wx = c * sub[:, 0] - s * sub[:, 1] + guess[0]
-            wy = s * sub[:, 0] + c * sub[:, 1] + guess[1]
-            # Nearest cell of the max-pooled level: one lookup per beam and offset.
-            u = np.floor((wx[None, :] + ox[:, None] - grid.origin[0]) / cell).astype(np.intp)
-            v = np.floor((wy[None, :] + oy[:, None] - grid.origin[1]) / cell).astype(np.intp)
-            np.clip(u, 0, cols - 1, out=u)
-            np.clip(v, 0, rows - 1, out=v)
-            scores = field_[v, u].mean(axis=1)
-            i = int(np.argmax(scores))
-            best.append((float(scores[i]), (guess[0] + ox[i], guess[1] + oy[i], th)))
-        best.sort(key=lambda b: -b[0])
-        winner: tuple[float, Pose] | None = None
-        for _, candidate in best[:3]:
-            refined = self.refiner.match(grid, pts, candidate)
-            if winner is None or refined.score > winner[0]:
-                winner = (refined.score, refined.pose)
-        if winner is None or winner[0] < needed:
-            return None
-        return winner[1]
 
     # ------------------------------------------------------------------ results
 
     def trajectory(self) -> Array:
         """(time_s, x, y, yaw) of every scan, on the optimised keyframes."""
-        rows = [(t, *compose(self.estimates[k], rel)) for t, k, rel in self.scan_poses]
+        rows = [(t, *compose(self.estimates[int(k)], (x, y, th)))
+                for t, k, x, y, th in self.scan_poses.rows()]  # fmt: skip
         return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
     def build_map(self) -> OccupancyGrid:
         """The whole map from every keyframe at its optimised pose (Eq. 1 in the update)."""
-        grid = OccupancyGrid(self.grid_settings)
-        for k, (pts, ranges) in enumerate(self.keyframe_points):
-            insert_scan(grid, pts, ranges, self.estimates[k], self.sensor_offset)
+        grid = (
+            OccupancyGrid(self.grid_settings)
+            if self.retired is None
+            else copy.deepcopy(self.retired)
+        )
+        with grid.deferred_filter():
+            for k in range(self._kept_from, len(self.keyframe_points)):
+                pts, ranges = self._scan(k)
+                insert_scan(grid, pts, ranges, self.estimates[k], self.sensor_offset)
         return grid
+
+    def _scan(self, k: int) -> tuple[Array, Array]:
+        kept = self.keyframe_points[k]
+        if kept is None:
+            raise LookupError(f"keyframe {k}'s scan is retired (max_keyframe_scans)")
+        return kept
+
+    def _retire(self) -> None:
+        """The oldest kept keyframe's scan into the retired map, at its pose now."""
+        k = self._kept_from
+        pts, ranges = self._scan(k)
+        if self.retired is None:
+            self.retired = OccupancyGrid(self.grid_settings)
+        insert_scan(self.retired, pts, ranges, self.estimates[k], self.sensor_offset)
+        self.keyframe_points[k] = None
+        self._kept_from += 1

@@ -1,0 +1,121 @@
+"""The pose graph live in the daemon: a loop closure runs on the mapping worker, never on
+the event loop, and the corrected map and path go to the viewers at once.
+
+The robot drives twice round a pillar of the simulated hall with a URG-04LX (scans cast in
+the simulator's world); each scan goes through :meth:`LiveMapping.map_urg_scan`, as the
+daemon's URG task sends it. The first loop search is held inside its worker call until the
+event loop has gone round 50 times, publishing to a real stream each time: a closure that
+blocked the loop would hang this test (it fails at the timeout instead).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+from typing import Any
+
+import pytest
+
+pytest.importorskip("gtsam")
+
+from robot.sim.scanner import SimScanner, urg_angles
+from robot.sim.scenarios import scenario
+from services.mapping.live import LiveMapping
+from services.mapping.mapper import Pose, Scan
+from services.stream import LiveStream
+from services.workers import DeviceWorker
+
+#: Round the pillar at (5, 5) m, 3 m out, in 5 cm steps (under a degree of turn a scan, so
+#: every scan goes into the map), twice.
+RADIUS_M, STEP_M, LAPS = 3.0, 0.05, 2
+
+
+def loop_scans() -> list[tuple[Scan, Pose]]:
+    world = scenario("hall").world
+    per_lap = round(2 * math.pi * RADIUS_M / STEP_M)
+    scans = []
+    for i in range(per_lap * LAPS + 1):
+        a = 2 * math.pi * i / per_lap - math.pi / 2
+        pose = (5.0 + RADIUS_M * math.cos(a), 5.0 + RADIUS_M * math.sin(a), a + math.pi / 2)
+        ranges = SimScanner(world, pose, 0.3, seed=i).scan_mm(0.0) / 1000.0
+        scans.append((Scan(ranges, urg_angles(), 0.1 * i), pose))
+    return scans
+
+
+class Sink:
+    """What the viewers were sent of the map, in order."""
+
+    def __init__(self, stream: LiveStream) -> None:
+        self.stream = stream
+        self.sent: list[tuple[str, int]] = []
+
+    def publish_map(
+        self, cells: Any, origin: Any, resolution: float, pose: Any, stamp: int
+    ) -> None:
+        self.stream.publish_map(cells, origin, resolution, pose, stamp)
+        self.sent.append(("map", stamp))
+
+    def publish_map_path(self, poses: Any, stamp_ns: int) -> None:
+        self.stream.publish_map_path(poses, stamp_ns)
+        self.sent.append(("path", len(poses)))
+
+
+def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishing() -> None:
+    scans = loop_scans()
+    held, release = threading.Event(), threading.Event()
+    ticks_while_held: list[bool] = []
+    stream = LiveStream(port=0)
+    sink = Sink(stream)
+
+    async def run() -> LiveMapping:
+        worker = DeviceWorker("mapping", timeout_s=60.0)  # a thread, as on the robot
+        maps = LiveMapping(worker, (0.0, 0.0), loops=True)
+        maps.stream = sink
+
+        def hold_first_search() -> None:
+            """Hold the graph's first loop search inside its worker call until released."""
+            slam: Any = maps.urg.mapper
+            original = slam._close_loops
+
+            def hold(k: int) -> None:
+                slam._close_loops = original
+                held.set()
+                release.wait(60.0)
+                original(k)
+
+            slam._close_loops = hold
+
+        async def drive() -> None:
+            for i, (scan, pose) in enumerate(scans):
+                await maps.map_urg_scan(scan, pose, int(scan.time_s * 1e9))
+                if i == 0:  # the graph exists now
+                    hold_first_search()
+
+        async def watch() -> None:
+            while not held.is_set():
+                await asyncio.sleep(0.001)
+            for i in range(50):  # the loop goes round, and the stream is fed, while held
+                stream.publish_status({"tick": i}, i)
+                ticks_while_held.append(worker.busy and not release.is_set())
+                await asyncio.sleep(0.002)
+            release.set()
+
+        async with asyncio.timeout(120):
+            await asyncio.gather(drive(), watch())
+        worker.close()
+        return maps
+
+    try:
+        maps = asyncio.run(run())
+    finally:
+        stream.close()
+    assert len(ticks_while_held) == 50 and all(ticks_while_held)
+    slam: Any = maps.urg.mapper
+    assert slam.stats.loops_accepted >= 1, (slam.stats.loops_accepted, slam.stats.loops_rejected)
+    # The map and its path went out with the closure, the path the graph's (every scan).
+    assert ("path", len(scans)) in sink.sent
+    x, y, yaw = slam.pose
+    end = scans[-1][1]
+    assert math.hypot(x - end[0], y - end[1]) < 0.05
+    assert abs(math.degrees(math.remainder(yaw - end[2], 2 * math.pi))) < 1.0
