@@ -12,6 +12,13 @@ local (<= 10 s apart) and revisit (> 10 s) subsets. The mappers:
 Each run is its own process, so its peak RSS is its own. Printed next to the published
 figures on the same metric (tests/data/README.md). Prints a table and a JSON line.
 
+Speed against BreezySLAM (``--speed``): BreezySLAM's own log, exp2 (641 URG-04LX scans,
+tests/data), through its RMHC_SLAM as its example ``log2pgm.py`` runs it (800 px over 32 m,
+seed 9999, its Rover's odometry), and through both robotd mappers with the same odometry:
+ms per scan, median and p99, each in its own process. BreezySLAM is not on PyPI; build it
+from its repository (``pip install ./python`` in a BreezySLAM checkout), or its row is
+left out with the reason.
+
     python bench/slam.py                  # both logs, both modes, both mappers (~5 min)
     python bench/slam.py --logs fr079 --mappers graph --modes odometry
     python bench/slam.py --logs intel --modes odometry --pictures docs/pictures
@@ -131,7 +138,72 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
 
 
 def _job(job: tuple[str, str, str, Path | None]) -> dict[str, Any]:
+    if job[0] == "exp2":
+        return speed_exp2(job[2])
     return run(*job)
+
+
+def speed_exp2(mapper: str) -> dict[str, Any]:
+    """ms per scan on exp2 for ``mapper`` ("rmhc": BreezySLAM's RMHC_SLAM, or robotd's)."""
+    path = DATA / "breezyslam_exp2.dat"
+    if mapper != "rmhc":
+        info = detect(path)
+        scans = list(read_log(path))
+        started = time.perf_counter()
+        mapped = map_scans(scans, info.sensor_offset, odometry=True, mapper=mapper)
+        wall, seconds = time.perf_counter() - started, mapped.seconds
+    else:
+        try:
+            from breezyslam.algorithms import RMHC_SLAM
+            from breezyslam.sensors import URG04LX
+            from breezyslam.vehicles import WheeledVehicle
+        except ImportError:
+            return {"log": "exp2", "mapper": mapper, "skipped": "breezyslam is not installed"}
+
+        class Rover(WheeledVehicle):  # type: ignore[misc]
+            """BreezySLAM's examples/mines.py rover: 77 mm wheels, 165 mm half axle."""
+
+            def __init__(self) -> None:
+                WheeledVehicle.__init__(self, 77, 165)
+
+            def extractOdometry(self, stamp: int, left: int, right: int) -> Any:
+                return stamp / 1e6, left * 180.0 / 2000, right * 180.0 / 2000
+
+        # As examples/mines.py reads it: the last token of a line is not a range.
+        rows = [line.split()[:-1] for line in path.read_text().splitlines() if line.strip()]
+        slam = RMHC_SLAM(URG04LX(70, 145), 800, 32, random_seed=9999)
+        rover = Rover()
+        times = []
+        started = time.perf_counter()
+        for toks in rows:
+            odo = rover.computePoseChange(int(toks[0]), int(toks[2]), int(toks[3]))
+            lidar = [int(t) for t in toks[24:]]
+            t0 = time.perf_counter()
+            slam.update(lidar, odo)
+            times.append(time.perf_counter() - t0)
+        wall, seconds = time.perf_counter() - started, np.array(times)
+    return {
+        "log": "exp2",
+        "mapper": mapper,
+        "scans": len(seconds),
+        "wall_s": wall,
+        "ms_median": float(np.median(seconds) * 1e3),
+        "ms_p99": float(np.percentile(seconds, 99) * 1e3),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def speed_table(results: list[dict[str, Any]]) -> str:
+    lines = [f"{'exp2 speed':18} {'scans':>5} {'ms med':>7} {'ms p99':>7} {'x RMHC':>7}"]
+    rmhc = next((r for r in results if r["mapper"] == "rmhc" and "skipped" not in r), None)
+    for r in results:
+        if "skipped" in r:
+            lines.append(f"{r['mapper']:18} skipped: {r['skipped']}")
+            continue
+        ratio = r["ms_median"] / rmhc["ms_median"] if rmhc else float("nan")
+        lines.append(f"{r['mapper']:18} {r['scans']:5d} {r['ms_median']:7.2f} "
+                     f"{r['ms_p99']:7.1f} {ratio:7.2f}")  # fmt: skip
+    return "\n".join(lines)
 
 
 def table(results: list[dict[str, Any]]) -> str:
@@ -165,20 +237,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", type=Path, help="also write the figures here")
     parser.add_argument("--pictures", type=Path, help="write each run's map.png into this folder")
+    parser.add_argument("--speed", action="store_true",
+                        help="also time BreezySLAM's RMHC and both mappers on exp2")  # fmt: skip
     args = parser.parse_args(argv)
-    jobs = [
+    jobs: list[tuple[str, str, str, Path | None]] = [
         (log, mode, m, args.pictures)
         for log in args.logs
         for mode in args.modes
         for m in args.mappers
     ]
+    if args.speed:
+        jobs += [("exp2", "odometry", m, None) for m in ("rmhc", *args.mappers)]
     # One process per run (maxtasksperchild=1): each peak RSS is that run's alone.
     with multiprocessing.Pool(args.jobs, maxtasksperchild=1) as pool:
         results = pool.map(_job, jobs, chunksize=1)
-    print(table(results))
-    print(json.dumps({"runs": results}))
+    runs = [r for r in results if r["log"] != "exp2"]
+    speed = [r for r in results if r["log"] == "exp2"]
+    if runs:
+        print(table(runs))
+    if speed:
+        print(speed_table(speed))
+    print(json.dumps({"runs": runs, "speed": speed}))
     if args.json:
-        args.json.write_text(json.dumps({"runs": results}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"runs": runs, "speed": speed}, indent=1) + "\n")
     return 0
 
 

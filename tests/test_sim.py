@@ -102,6 +102,25 @@ def test_every_scenario_runs_to_completion_against_its_truth(name: str, tmp_path
         assert (tmp_path / "path.geojson").exists()
 
 
+def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
+    tmp_path: Path,
+) -> None:
+    """Round two pillars of the hall (35 m) with a URG and back to the first station. The
+    scan matcher alone ends 22.6 cm from the truth; the pose graph closes the loop (3
+    closures, 2 map rebuilds) and ends 3.8 cm from it (seed 0)."""
+    pytest.importorskip("gtsam")
+    summary = short_run(tmp_path, "hall-loop")
+    stations = summary["stations"]
+    assert len(stations) == 5 and all(s["reached"] for s in stations)
+    first, last = stations[0]["truth"], stations[-1]["truth"]
+    # Back where it started, to its odometry's drift over the loop (6 cm).
+    assert abs(first["x_m"] - last["x_m"]) < 0.15 and abs(first["y_m"] - last["y_m"]) < 0.15
+    urg = summary["occupancy_map"]
+    assert urg["mapper"] == "pose graph" and urg["loop_closures_accepted"] >= 1, urg
+    assert urg["map_rebuilds"] >= 1
+    assert urg["final_pose_error_m"] < 0.08 and urg["final_yaw_error_deg"] < 1.5, urg
+
+
 def test_simulated_sensors_run_the_real_drivers(tmp_path: Path) -> None:
     chosen = scenario("room")
     config = sim_config(load_config(None), chosen, out_dir=tmp_path, short=True, seed=0)
