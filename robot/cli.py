@@ -138,6 +138,18 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--short", action="store_true", help="coarse sweep pattern (what CI runs)")
     sim.add_argument("--no-stream", action="store_true", help="do not start the live stream")
 
+    base = commands.add_parser(
+        "base", help="the fleet's base station: every robot of a site on one live stream"
+    )
+    base.add_argument("--site", default="site", help="the robots' [fleet] site (default: site)")
+    base.add_argument(
+        "--listen", action="append", metavar="ENDPOINT",
+        help="zenoh endpoint for the robots (default tcp/127.0.0.1:7447; repeatable)",
+    )  # fmt: skip
+    base.add_argument("--port", type=_number(0, 65535, int), default=8765,
+                      help="the viewers' WebSocket port on 127.0.0.1 (default 8765)")  # fmt: skip
+    base.add_argument("--record", metavar="FILE.mcap", help="record the whole site into one MCAP")
+
     mapper = commands.add_parser(
         "map",
         help="map a recorded 2D lidar log: map.pgm + map.yaml, map.png, trajectory.csv, "
@@ -286,6 +298,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.command in ("replay", "export"):
         return _replay(args)
+    if args.command == "base":
+        from robot.base import serve
+
+        listen = tuple(args.listen or ["tcp/127.0.0.1:7447"])
+        record = Path(args.record) if args.record else None
+        return serve(args.site, listen=listen, port=args.port, record=record)
     if args.command == "recover":
         return _recover(args)
     if args.command == "config":

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,6 +321,21 @@ class RecordingSection:
 
 
 @dataclass(frozen=True)
+class FleetSection:
+    """The fleet link (services/fleet.py): the live stream also published on Eclipse Zenoh
+    under robotd/<site>/<robot>/..., for a base station (``robotd base``). Needs the
+    ``fleet`` extra and the stream on; the robot connects out, and listens on nothing."""
+
+    enabled: bool = False
+    site: str = "site"
+    robot: str = "robot"
+    #: Zenoh endpoints of the base station (tried again in the background until it is up).
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    #: Messages kept per topic for a base station that was away (about 60 s at 10 Hz).
+    history_samples: int = _num(600, 1, 100_000)
+
+
+@dataclass(frozen=True)
 class EmulationSection:
     """Only for `hardware = "emulated"`: faults to inject, and the noise seed."""
 
@@ -356,6 +372,7 @@ class Config:
     motion: MotionSection = field(default_factory=MotionSection)
     stream: StreamSection = field(default_factory=StreamSection)
     recording: RecordingSection = field(default_factory=RecordingSection)
+    fleet: FleetSection = field(default_factory=FleetSection)
     emulation: EmulationSection = field(default_factory=EmulationSection)
 
     @property
@@ -437,6 +454,25 @@ def _check_consistency(config: Config, file: str) -> None:
             file,
             "stream.host",
             f"{config.stream.host!r} is not loopback; set stream.allow_remote = true to expose the stream",
+        )
+    fleet = config.fleet
+    for key in ("site", "robot"):
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", getattr(fleet, key)):
+            raise ConfigError(
+                file,
+                f"fleet.{key}",
+                f"expected 1-64 letters, digits, _ or -, got {getattr(fleet, key)!r}",
+            )
+    for endpoint in fleet.connect:
+        if not re.fullmatch(r"(tcp|udp|tls|quic)/\S+:\d{1,5}", endpoint):
+            raise ConfigError(
+                file, "fleet.connect", f"expected endpoints like tcp/HOST:PORT, got {endpoint!r}"
+            )
+    if fleet.enabled and not config.stream.enabled:
+        raise ConfigError(
+            file,
+            "fleet.enabled",
+            "the fleet link sends the live stream's messages: needs stream.enabled",
         )
     us = config.ultrasonic
     for side in ("front", "left", "right"):

@@ -30,6 +30,7 @@ from robot.notify import Notifier, watchdog_period_s
 from robot.outputs import SessionOutputs
 from robot.status import publish_live, status_line
 from robot.wiring import head_geometry, motion_gate, range_filter
+from services.fleet import FleetError, open_link
 from services.gps_service import GpsService
 from services.mapping.live import LiveMapping
 from services.motion_gate import MotionGateService
@@ -131,6 +132,7 @@ class Daemon:
             out_dir, self.points, self.pose, self.gps, self.mission, self.maps, self.time
         )
         self.stream: Any = None
+        self.fleet: Any = None
         self.recorder: Recorder | NullRecorder = NullRecorder()
         self.result = MissionResult()
         self._started_wall = time.monotonic()
@@ -188,14 +190,19 @@ class Daemon:
             ) from None
         self.points.stream = self.maps.stream = self.stream
         self.result.stream_port = self.stream.port
+        if self.config.fleet.enabled:  # the stream's messages to the base station too
+            try:
+                self.fleet = open_link(self.config.fleet)
+            except FleetError as exc:
+                raise StartError(str(exc)) from None
+            self.stream.tap = self.fleet.offer
 
     def _robot_moving(self) -> bool:
         """Whether the robot moves now or has moved since the previous camera frame."""
         drive = self.robot.drive
         if drive is None:
             return False
-        moved = drive.moves != self._moves_seen
-        self._moves_seen = drive.moves
+        moved, self._moves_seen = drive.moves != self._moves_seen, drive.moves
         return moved or drive.is_moving
 
     async def write_outputs(self) -> list[str]:
@@ -218,14 +225,9 @@ class Daemon:
     # ---------------------------------------------------------------- services
 
     async def _follow_urg(self) -> None:
-        if self.robot.urg is not None:
-            await self.maps.follow_urg(
-                self.robot.urg,
-                self.urg_worker,
-                self.pose,
-                self.mission.heading_trusted,
-                self.config.urg.period_s,
-            )
+        if (urg := self.robot.urg) is not None:
+            trusted, period = self.mission.heading_trusted, self.config.urg.period_s
+            await self.maps.follow_urg(urg, self.urg_worker, self.pose, trusted, period)
 
     async def _publish(self) -> None:
         await publish_live(
@@ -366,6 +368,8 @@ class Daemon:
                 # Whatever failed above, the recording gets its footer, the stream lets its
                 # viewers go, and every worker stops before the CLI closes its device.
                 self.recorder.close()
+                if self.fleet is not None:
+                    self.fleet.close()
                 if self.stream is not None:
                     self.stream.close()
                 for worker in self.workers:
@@ -387,13 +391,9 @@ class Daemon:
         self.result.calibrated = stations.calibrated
         # Not dataclasses.asdict: it rebuilds a Counter from (key, value) pairs as keys.
         self.result.stats = {
-            "steps_done": stats.steps_done,
-            "steps_failed": stats.steps_failed,
-            "steps_remeasured": stats.steps_remeasured,
-            "samples_taken": stats.samples_taken,
-            "failures": dict(stats.failures),
-            "lidar_outages": list(stats.lidar_outages),
-            "health": stats.health,
-            "obstacle_stops": self.guard.stops,
-        }
+            "steps_done": stats.steps_done, "steps_failed": stats.steps_failed,
+            "steps_remeasured": stats.steps_remeasured, "samples_taken": stats.samples_taken,
+            "failures": dict(stats.failures), "lidar_outages": list(stats.lidar_outages),
+            "health": stats.health, "obstacle_stops": self.guard.stops,
+        }  # fmt: skip
         return self.result

@@ -36,12 +36,12 @@ the daemon with the GIL held.
 
 from __future__ import annotations
 
+import json
 import logging
-import math
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 import cv2
@@ -67,20 +67,20 @@ from foxglove.messages import (
     LogLevel,
     PackedElementField,
     PackedElementFieldNumericType,
-    PointCloud,
     Pose,
     PoseInFrame,
     PosesInFrame,
-    Quaternion,
-    Timestamp,
     Vector2,
     Vector3,
 )
 from foxglove.websocket import Client, ServerListener
 
 from drivers.gps import GpsFix
+from services.foxglove_messages import packed_cloud
+from services.foxglove_messages import planar_pose as _planar_pose
+from services.foxglove_messages import timestamp as _stamp
+from services.foxglove_messages import yaw_rotation as _yaw_quaternion
 from services.odometry import Pose as RobotPose
-from services.points import CLOUD_POINT
 from services.schemas import STATUS_SCHEMA
 from services.stream_gate import StreamGate, ViewerLimits
 from services.timebase import TimeBase
@@ -92,46 +92,6 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 LOG_QUEUE_LINES = 1000
 #: How long close() waits for the SDK's server to stop before leaving it to process exit.
 STOP_TIMEOUT_S = 2.0
-
-
-def _stamp(ns: int) -> Timestamp:
-    return Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
-
-
-def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by ``yaw`` radians about z."""
-    return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
-
-
-def _planar_pose(x_m: float, y_m: float, yaw_rad: float) -> Pose:
-    return Pose(position=Vector3(x=x_m, y=y_m, z=0.0), orientation=_yaw_quaternion(yaw_rad))
-
-
-def _yaw_quaternion(yaw: float) -> Quaternion:
-    x, y, z, w = yaw_quaternion(yaw)
-    return Quaternion(x=x, y=y, z=z, w=w)
-
-
-def packed_cloud(data: bytes, stamp_ns: int) -> PointCloud:
-    """A foxglove.PointCloud of points packed as :data:`services.points.CLOUD_POINT`."""
-    u8, f32 = PackedElementFieldNumericType.Uint8, PackedElementFieldNumericType.Float32
-    fields = [
-        PackedElementField(name="x", offset=0, type=f32),
-        PackedElementField(name="y", offset=4, type=f32),
-        PackedElementField(name="z", offset=8, type=f32),
-        PackedElementField(name="red", offset=12, type=u8),
-        PackedElementField(name="green", offset=13, type=u8),
-        PackedElementField(name="blue", offset=14, type=u8),
-        PackedElementField(name="alpha", offset=15, type=u8),
-    ]
-    return PointCloud(
-        timestamp=_stamp(stamp_ns),
-        frame_id="world",
-        pose=Pose(position=Vector3(x=0, y=0, z=0), orientation=Quaternion(x=0, y=0, z=0, w=1)),
-        point_stride=CLOUD_POINT.size,
-        fields=fields,
-        data=data,
-    )
 
 
 class _Viewers(ServerListener):
@@ -213,7 +173,19 @@ class LiveStream:
         self.status = foxglove.Channel("/robotd/status", schema=STATUS_SCHEMA, context=ctx)
         self.handler = _LogQueue()
         logging.getLogger().addHandler(self.handler)
+        #: Also handed every message (topic, schema name, encoded bytes, epoch ns): the
+        #: fleet link (:mod:`services.fleet`) sends the same bytes to a base station.
+        self.tap: Callable[[str, str, bytes, int], None] | None = None
         log.info("stream listening host=%s port=%d", host, self.port)
+
+    def _send(self, channel: Any, message: Any, log_time: int) -> None:
+        """``message`` on ``channel`` to the viewers, and to the tap if there is one."""
+        channel.log(message, log_time=log_time)
+        if self.tap is not None:
+            if isinstance(message, dict):  # the status, a JSON channel
+                self.tap(channel.topic(), "robotd.Status", json.dumps(message).encode(), log_time)
+            else:
+                self.tap(channel.topic(), message.get_schema().name, message.encode(), log_time)
 
     def publish_points(self, data: bytes, stamp_ns: int) -> None:
         """New points (packed as :data:`services.points.CLOUD_POINT`), stamped with the
@@ -221,19 +193,20 @@ class LiveStream:
         if not data:
             return
         epoch = self.time.epoch_ns(stamp_ns)
-        self.points.log(packed_cloud(data, epoch), log_time=epoch)
+        self._send(self.points, packed_cloud(data, epoch), log_time=epoch)
 
     def publish_cloud(self, data: bytes, stamp_ns: int) -> None:
         """Every point of the mission so far (packed), for a 3D panel to show whole."""
         epoch = self.time.epoch_ns(stamp_ns)
-        self.cloud.log(packed_cloud(data, epoch), log_time=epoch)
+        self._send(self.cloud, packed_cloud(data, epoch), log_time=epoch)
 
     def publish_pose(self, pose: RobotPose) -> None:
         epoch = self.time.epoch_ns(pose.stamp_ns)
         stamp = _stamp(epoch)
         orientation = _yaw_quaternion(pose.yaw_rad)
         position = Vector3(x=pose.x_m, y=pose.y_m, z=0.0)
-        self.pose.log(
+        self._send(
+            self.pose,
             PoseInFrame(
                 timestamp=stamp,
                 frame_id="world",
@@ -248,7 +221,7 @@ class LiveStream:
             translation=position,
             rotation=orientation,
         )
-        self.tf.log(FrameTransforms(transforms=[transform]), log_time=epoch)
+        self._send(self.tf, FrameTransforms(transforms=[transform]), log_time=epoch)
 
     def publish_map(
         self,
@@ -264,7 +237,8 @@ class LiveStream:
         cols = cells.shape[1]
         stamp_ns = self.time.epoch_ns(stamp_ns)
         stamp = _stamp(stamp_ns)
-        self.map.log(
+        self._send(
+            self.map,
             Grid(
                 timestamp=stamp,
                 frame_id="world",
@@ -282,7 +256,8 @@ class LiveStream:
             ),
             log_time=stamp_ns,
         )
-        self.map_pose.log(
+        self._send(
+            self.map_pose,
             PoseInFrame(timestamp=stamp, frame_id="world", pose=_planar_pose(*pose)),
             log_time=stamp_ns,
         )
@@ -291,7 +266,8 @@ class LiveStream:
         """The map's path (x, y, yaw per scan, oldest first; with the pose graph, as optimised
         now: a loop closure moves the old part too) as foxglove.PosesInFrame."""
         stamp_ns = self.time.epoch_ns(stamp_ns)
-        self.map_path.log(
+        self._send(
+            self.map_path,
             PosesInFrame(
                 timestamp=_stamp(stamp_ns),
                 frame_id="world",
@@ -302,7 +278,8 @@ class LiveStream:
 
     def publish_fix(self, fix: GpsFix, stamp_ns: int) -> None:
         stamp_ns = self.time.epoch_ns(stamp_ns)
-        self.gps.log(
+        self._send(
+            self.gps,
             LocationFix(
                 timestamp=_stamp(stamp_ns),
                 frame_id="gps",
@@ -322,7 +299,8 @@ class LiveStream:
         ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
         stamp_ns = self.time.epoch_ns(stamp_ns)
         if ok:
-            self.camera.log(
+            self._send(
+                self.camera,
                 CompressedImage(
                     timestamp=_stamp(stamp_ns),
                     frame_id="camera",
@@ -333,7 +311,7 @@ class LiveStream:
             )
 
     def publish_status(self, status: dict[str, Any], stamp_ns: int) -> None:
-        self.status.log(status, log_time=self.time.epoch_ns(stamp_ns))
+        self._send(self.status, status, log_time=self.time.epoch_ns(stamp_ns))
 
     def publish_logs(self) -> None:
         """Send the queued log lines (call from the event loop)."""
@@ -343,7 +321,8 @@ class LiveStream:
             # When it is sent (at most 0.1 s after the line): the simulator's log lines
             # then sit on its fixed epoch with everything else.
             ns = self.time.now_ns()
-            self.logs.log(
+            self._send(
+                self.logs,
                 Log(
                     timestamp=_stamp(ns),
                     level=_LogQueue.LEVELS.get(record.levelno, LogLevel.Info),

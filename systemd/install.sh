@@ -33,7 +33,7 @@ if [ "${SKIP_VENV:-0}" != 1 ]; then
     # (python3-picamera2), not from PyPI.
     "$python" -m venv --system-site-packages "$root/opt/robotd/venv"
     "$root/opt/robotd/venv/bin/pip" install --quiet --upgrade pip
-    "$root/opt/robotd/venv/bin/pip" install --quiet "$here[pi,slam]"
+    "$root/opt/robotd/venv/bin/pip" install --quiet "$here[pi,slam,fleet]"
 fi
 install -m 644 "$here/README.md" "$root/opt/robotd/README.md"
 

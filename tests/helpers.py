@@ -180,3 +180,32 @@ def raw_viewer(
     sock.sendall(ws_frame(json.dumps(request).encode()))
     sock.settimeout(5.0)
     return sock, f"{status}; subscribed to {len(wanted)}"
+
+
+NODE_DIR = ROOT / "tests" / "node"
+
+
+def node_check(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    """Run one of tests/node's scripts (Foxglove's own libraries) and return its JSON; skips
+    without node (fails under CI, where ``make test`` installs it)."""
+    import shutil
+
+    import pytest
+
+    node = shutil.which("node")
+    if node is None or not (NODE_DIR / "node_modules").is_dir():
+        reason = "node or tests/node/node_modules missing (make test runs npm ci)"
+        if os.environ.get("CI"):
+            pytest.fail(reason)
+        pytest.skip(reason)
+    done = subprocess.run(
+        [node, script, *args],
+        cwd=NODE_DIR,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result: dict[str, Any] = json.loads(done.stdout)
+    return result

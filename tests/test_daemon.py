@@ -140,7 +140,7 @@ def test_stream_refuses_a_non_loopback_bind_unless_configured(tmp_path: Path) ->
 
 
 def test_pose_message_orientation_is_the_yaw() -> None:
-    from services.stream import yaw_quaternion
+    from services.foxglove_messages import yaw_quaternion
 
     assert yaw_quaternion(math.pi / 2) == pytest.approx((0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5)))
 

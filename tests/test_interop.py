@@ -9,8 +9,6 @@ seek. Both run under node (``tests/node/``, installed by ``make test`` with ``np
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -22,8 +20,8 @@ from robot.config import load_config
 from robot.simulate import SIM_EPOCH_NS, run_sim
 from services.recording import read_recording
 from tests.helpers import ROOT, robotd, run_config
+from tests.helpers import node_check as _node
 
-NODE_DIR = ROOT / "tests" / "node"
 #: One worker runs this module, so the yard run below is made once, not once per worker.
 pytestmark = pytest.mark.xdist_group("interop")
 
@@ -40,26 +38,6 @@ def yard(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
     daemons: list[Any] = []
     run_sim(with_urg, "yard", out_dir=out, short=True, stream=False, on_daemon=daemons.append)
     return out, daemons[0]
-
-
-def _node(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    node = shutil.which("node")
-    if node is None or not (NODE_DIR / "node_modules").is_dir():
-        reason = "node or tests/node/node_modules missing (make test runs npm ci)"
-        if os.environ.get("CI"):
-            pytest.fail(reason)
-        pytest.skip(reason)
-    done = subprocess.run(
-        [node, script, *args],
-        cwd=NODE_DIR,
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    result: dict[str, Any] = json.loads(done.stdout)
-    return result
 
 
 def test_mcap_indexed_reader_reads_every_message_of_a_recording_by_index(

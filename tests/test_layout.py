@@ -57,6 +57,8 @@ ROBOT_LAYERS = [
     # what runs on a robot: calibration, checks, the mission, the daemon and its parts
     {"robot.calibrate", "robot.check", "robot.mission", "robot.outputs", "robot.status",
      "robot.daemon", "robot.replay", "robot.maplog", "robot.progress"},
+    # the fleet's base station: no robot below it, only the fleet's services
+    {"robot.base"},
     # the simulation runner (above the daemon it drives) and the command line
     {"robot.simulate"},
     {"robot.cli", "robot.__main__"},

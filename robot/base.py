@@ -1,0 +1,168 @@
+"""``robotd base``: the fleet's base station, one live view of every robot of a site.
+
+A zenoh router (a Python session in ``router`` mode: ``zenohd`` is needed by nothing)
+listening on ``listen`` (loopback unless configured) takes every robot's fleet link
+(:mod:`services.fleet`). It subscribes to ``robotd/<site>/*/**`` with an advanced
+subscriber: history from each robot's cache when either side (re)joins, and recovery of
+missed samples. It re-serves every message, as the bytes it came in, through foxglove-sdk
+on one WebSocket server: ``robotd/<site>/r1/pose`` is the topic ``/r1/pose``, its schema
+the robot's (the foxglove message named by the zenoh encoding, or robotd's status schema).
+A viewer opens one connection for the whole site; ``record`` also writes it all into one
+site MCAP. Robots coming and going (their liveliness tokens) are logged and counted.
+
+Messages keep their robot's epoch time as their log time (the attachment); the SDK's own
+threads carry them to the viewers, so nothing here needs an event loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import foxglove
+import foxglove.messages
+
+from services.fleet import NAME, session_config
+from services.schemas import STATUS_SCHEMA
+
+log = logging.getLogger("robotd.base")
+
+
+@dataclass
+class BaseCounts:
+    messages: int = 0
+    #: Per robot: messages received.
+    robots: dict[str, int] = field(default_factory=dict)
+    alive: set[str] = field(default_factory=set)
+    undecodable: int = 0
+
+
+class BaseStation:
+    """The base station of ``site``: router on ``listen``, viewers on ``port``."""
+
+    def __init__(
+        self,
+        site: str,
+        *,
+        listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+        port: int = 8765,
+        record: Path | None = None,
+        users: dict[str, str] | None = None,
+    ) -> None:
+        import zenoh
+        import zenoh.ext as ze
+
+        if not NAME.match(site):
+            raise ValueError(f"site {site!r} must be 1-64 letters, digits, _ or -")
+        self.site = site
+        self.counts = BaseCounts()
+        self._lock = threading.Lock()
+        self._channels: dict[str, Any] = {}
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(
+            name=f"robotd base {site}", host="127.0.0.1", port=port, context=self.context
+        )
+        self.port = self.server.port
+        self.mcap: Any = None
+        if record is not None:
+            self.mcap = foxglove.open_mcap(str(record), allow_overwrite=True, context=self.context)
+        self.session: Any = zenoh.open(session_config("router", listen=listen))
+        self.subscriber: Any = ze.declare_advanced_subscriber(
+            self.session,
+            f"robotd/{site}/*/**",
+            self._on_sample,
+            history=ze.HistoryConfig(detect_late_publishers=True, max_age=60.0),
+            recovery=ze.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            subscriber_detection=True,
+        )
+        self.alive: Any = self.session.liveliness().declare_subscriber(
+            f"robotd/{site}/alive/*", self._on_alive, history=True
+        )
+        log.info("base station up site=%s listen=%s port=%d", site, ",".join(listen), self.port)
+
+    def _on_sample(self, sample: Any) -> None:
+        parts = str(sample.key_expr).split("/", 3)  # robotd, site, robot, topic
+        if len(parts) != 4 or parts[2] == "alive":
+            return
+        robot, topic = parts[2], parts[3]
+        schema = str(sample.encoding).partition(";")[2]  # "application/protobuf;<schema>"
+        attachment = sample.attachment
+        stamp_ns = int.from_bytes(attachment.to_bytes(), "little") if attachment else None
+        try:
+            channel = self._channel(f"/{robot}/{topic}", schema)
+        except (AttributeError, ValueError) as exc:
+            self.counts.undecodable += 1
+            log.warning("base: unknown schema topic=/%s/%s schema=%s error=%s", robot, topic,
+                        schema, exc)  # fmt: skip
+            return
+        channel.log(sample.payload.to_bytes(), log_time=stamp_ns)
+        with self._lock:
+            self.counts.messages += 1
+            self.counts.robots[robot] = self.counts.robots.get(robot, 0) + 1
+
+    def _channel(self, topic: str, schema_name: str) -> Any:
+        with self._lock:
+            channel = self._channels.get(topic)
+            if channel is None:
+                if schema_name == "robotd.Status":
+                    channel = foxglove.Channel(topic, schema=STATUS_SCHEMA, context=self.context)
+                else:
+                    kind = schema_name.removeprefix("foxglove.")
+                    if not kind.isidentifier():
+                        raise ValueError(f"not a foxglove schema: {schema_name!r}")
+                    schema = getattr(foxglove.messages, kind).get_schema()
+                    channel = foxglove.Channel(
+                        topic, message_encoding="protobuf", schema=schema, context=self.context
+                    )
+                self._channels[topic] = channel
+            return channel
+
+    def _on_alive(self, sample: Any) -> None:
+        robot = str(sample.key_expr).rsplit("/", 1)[-1]
+        import zenoh
+
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.counts.alive.add(robot)
+                log.info("base: robot up robot=%s alive=%d", robot, len(self.counts.alive))
+            else:
+                self.counts.alive.discard(robot)
+                log.warning("base: robot gone robot=%s alive=%d", robot, len(self.counts.alive))
+
+    def close(self) -> None:
+        """Stop taking robots, close the site recording (its summary written), stop serving."""
+        for closeable in (self.alive, self.subscriber):
+            closeable.undeclare()
+        self.session.close()
+        if self.mcap is not None:
+            self.mcap.close()
+        self.server.stop()
+        log.info("base station closed messages=%d robots=%s", self.counts.messages,
+                 dict(self.counts.robots))  # fmt: skip
+
+
+def serve(site: str, *, listen: tuple[str, ...], port: int, record: Path | None) -> int:
+    """``robotd base``: serve until SIGTERM or SIGINT; the exit status."""
+    import signal
+
+    try:
+        station = BaseStation(site, listen=listen, port=port, record=record)
+    except (ValueError, OSError) as exc:
+        print(f"robotd: base: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # zenoh.ZError: the endpoint cannot be listened on
+        print(f"robotd: base: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"base station for site {site}: viewers on ws://127.0.0.1:{station.port}", flush=True)
+    while not stop.wait(10.0):
+        c = station.counts
+        log.info("base: alive=%s messages=%d", ",".join(sorted(c.alive)) or "none", c.messages)
+    station.close()
+    return 0
