@@ -10,14 +10,21 @@ the robot's (the foxglove message named by the zenoh encoding, or robotd's statu
 A viewer opens one connection for the whole site; ``record`` also writes it all into one
 site MCAP. Robots coming and going (their liveliness tokens) are logged and counted.
 
+With ``users`` (robot name -> password), a robot must log in with its name and password
+(zenoh's user/password authentication) and may then put only under its own keys,
+``robotd/<site>/<robot>/**`` and its liveliness token (zenoh's access control, deny by
+default): a robot with wrong credentials is not connected, and r1 cannot publish as r2.
+
 Messages keep their robot's epoch time as their log time (the attachment); the SDK's own
 threads carry them to the viewers, so nothing here needs an event loop.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
+import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +77,11 @@ class BaseStation:
         self.mcap: Any = None
         if record is not None:
             self.mcap = foxglove.open_mcap(str(record), allow_overwrite=True, context=self.context)
-        self.session: Any = zenoh.open(session_config("router", listen=listen))
+        config = session_config("router", listen=listen)
+        if users:
+            self._users_dir = tempfile.TemporaryDirectory(prefix="robotd-base-")
+            _restrict(config, site, users, Path(self._users_dir.name))
+        self.session: Any = zenoh.open(config)
         self.subscriber: Any = ze.declare_advanced_subscriber(
             self.session,
             f"robotd/{site}/*/**",
@@ -145,12 +156,70 @@ class BaseStation:
                  dict(self.counts.robots))  # fmt: skip
 
 
-def serve(site: str, *, listen: tuple[str, ...], port: int, record: Path | None) -> int:
+#: What a robot may do on its own keys: publish (and reply to history queries from its
+#: cache), hold its liveliness token, and the advanced publisher's own bookkeeping.
+_ROBOT_MESSAGES = [
+    "put", "delete", "declare_queryable", "reply", "query", "declare_subscriber",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+]  # fmt: skip
+
+
+def _restrict(config: Any, site: str, users: dict[str, str], folder: Path) -> None:
+    """User/password login from ``users``, and each robot allowed its own keys only."""
+    for robot, password in users.items():
+        if not NAME.match(robot) or ":" in password or "\n" in password or not password:
+            raise ValueError(f"users: robot {robot!r} needs a name (letters, digits, _ -) "
+                             "and a non-empty password without ':' or newlines")  # fmt: skip
+    dictionary = folder / "users"
+    dictionary.touch(mode=0o600)
+    dictionary.write_text("".join(f"{r}:{p}\n" for r, p in users.items()))
+    config.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": str(dictionary)}))
+    rules = [
+        {
+            "id": f"own-{robot}",
+            "messages": _ROBOT_MESSAGES,
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": [f"robotd/{site}/{robot}/**", f"robotd/{site}/alive/{robot}", "@adv/**"],
+        }
+        for robot in users
+    ]
+    subjects = [{"id": robot, "usernames": [robot]} for robot in users]
+    policies = [{"rules": [f"own-{robot}"], "subjects": [robot]} for robot in users]
+    access = {"enabled": True, "default_permission": "deny", "rules": rules,
+              "subjects": subjects, "policies": policies}  # fmt: skip
+    config.insert_json5("access_control", json.dumps(access))
+
+
+def read_users(path: Path) -> dict[str, str]:
+    """``robot:password`` lines (# comments); refused if others may read the file."""
+    if path.stat().st_mode & 0o077:
+        raise ValueError(f"{path}: readable by others; chmod 600 it")
+    users = {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        robot, sep, password = line.strip().partition(":")
+        if not sep:
+            raise ValueError(f"{path}:{number}: expected robot:password")
+        users[robot] = password
+    return users
+
+
+def serve(
+    site: str,
+    *,
+    listen: tuple[str, ...],
+    port: int,
+    record: Path | None,
+    users_file: Path | None = None,
+) -> int:
     """``robotd base``: serve until SIGTERM or SIGINT; the exit status."""
     import signal
 
     try:
-        station = BaseStation(site, listen=listen, port=port, record=record)
+        users = read_users(users_file) if users_file is not None else None
+        station = BaseStation(site, listen=listen, port=port, record=record, users=users)
     except (ValueError, OSError) as exc:
         print(f"robotd: base: {exc}", file=sys.stderr)
         return 2

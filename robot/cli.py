@@ -149,6 +149,8 @@ def _parser() -> argparse.ArgumentParser:
     base.add_argument("--port", type=_number(0, 65535, int), default=8765,
                       help="the viewers' WebSocket port on 127.0.0.1 (default 8765)")  # fmt: skip
     base.add_argument("--record", metavar="FILE.mcap", help="record the whole site into one MCAP")
+    base.add_argument("--users", metavar="FILE",
+                      help="robot:password lines (chmod 600): robots log in, each on its own keys")  # fmt: skip
 
     mapper = commands.add_parser(
         "map",
@@ -303,7 +305,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         listen = tuple(args.listen or ["tcp/127.0.0.1:7447"])
         record = Path(args.record) if args.record else None
-        return serve(args.site, listen=listen, port=args.port, record=record)
+        users = Path(args.users) if args.users else None
+        return serve(args.site, listen=listen, port=args.port, record=record, users_file=users)
     if args.command == "recover":
         return _recover(args)
     if args.command == "config":

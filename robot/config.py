@@ -333,6 +333,9 @@ class FleetSection:
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     #: Messages kept per topic for a base station that was away (about 60 s at 10 Hz).
     history_samples: int = _num(600, 1, 100_000)
+    #: A file holding this robot's password for a base station with ``--users`` (the user
+    #: is the robot's name); "" logs in with none.
+    password_file: str = ""
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ import re
 import threading
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger("robotd.fleet")
@@ -198,11 +199,20 @@ def open_link(section: Any) -> FleetLink:
             "fleet: eclipse-zenoh is not installed (pip install 'robotd[fleet]'), "
             "or set fleet.enabled = false"
         )
+    password = ""
+    if section.password_file:
+        try:
+            password = Path(section.password_file).read_text().strip()
+        except OSError as exc:
+            why = exc.strerror or exc
+            raise FleetError(f"fleet.password_file: {why}: {section.password_file}") from None
     return FleetLink(
         FleetSettings(
             site=section.site,
             robot=section.robot,
             connect=tuple(section.connect),
             history_samples=section.history_samples,
+            user=section.robot if password else "",
+            password=password,
         )
     )

@@ -4,6 +4,8 @@ the base station to a real Foxglove client (``@foxglove/ws-protocol``) and a sit
 
 from __future__ import annotations
 
+import contextlib
+import json
 import socket
 import threading
 import time
@@ -11,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.reader import make_reader
 
 pytest.importorskip("zenoh")
 
@@ -154,3 +157,163 @@ def test_a_simulated_robot_with_a_fleet_link_reaches_the_base_station(tmp_path: 
         base.close()
     assert {"/sim1/pose", "/sim1/points", "/sim1/status", "/sim1/map"} <= topics, topics
     assert summary["points"] > 0 and summary["steps_failed"] == 0
+
+
+def test_robots_log_in_and_each_publishes_under_its_own_name_only(tmp_path: Path) -> None:
+    """A base station with users: the right password gets through; a wrong one is not
+    connected; r1 putting under r2's keys, or posing as r2, is denied."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    base = BaseStation("test", listen=(endpoint,), port=0, users={"r1": "s3cret", "r2": "other"})
+
+    def link(robot: str, user: str, password: str) -> FleetLink:
+        return FleetLink(
+            FleetSettings(
+                site="test", robot=robot, connect=(endpoint,), user=user, password=password
+            )
+        )
+
+    good, wrong, impostor = (
+        link("r1", "r1", "s3cret"),
+        link("r1", "r1", "guess"),
+        link("r2", "r1", "s3cret"),
+    )
+    try:
+        assert wait_for(lambda: len(list(good.session.info.routers_zid())) == 1)
+        for i in range(5):
+            for each in (good, wrong, impostor):
+                each.offer("/robotd/pose", "foxglove.PoseInFrame", b"", i)
+        good.session.put("robotd/test/r2/pose", b"spoofed")  # r1's session, r2's key
+        assert wait_for(lambda: base.counts.robots.get("r1", 0) >= 5), base.counts
+        time.sleep(1.0)  # time for anything that should not arrive to arrive
+        assert not list(wrong.session.info.routers_zid())  # refused at login
+    finally:
+        for each in (good, wrong, impostor):
+            each.close()
+        base.close()
+    assert "r2" not in base.counts.robots, base.counts
+    assert base.counts.alive <= {"r1"}
+
+
+def test_a_users_file_readable_by_others_is_refused(tmp_path: Path) -> None:
+    from robot.base import read_users
+
+    users = tmp_path / "users"
+    users.write_text("r1:pw\n# comment\n\nr2:pw2\n")
+    users.chmod(0o644)
+    with pytest.raises(ValueError, match="readable by others"):
+        read_users(users)
+    users.chmod(0o600)
+    assert read_users(users) == {"r1": "pw", "r2": "pw2"}
+    users.write_text("r1 pw\n")
+    with pytest.raises(ValueError, match="expected robot:password"):
+        read_users(users)
+
+
+class CuttableProxy:
+    """A loopback TCP proxy whose link can be cut: every connection closed, new ones refused
+    (the listening socket closed too), until :meth:`restore`."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target = target_port
+        self.port = free_port()
+        self._conns: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._server: socket.socket | None = None
+        self.restore()
+
+    def restore(self) -> None:
+        server = socket.create_server(("127.0.0.1", self.port), reuse_port=False)
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._server = server
+        threading.Thread(target=self._accept, args=(server,), daemon=True).start()
+
+    def _accept(self, server: socket.socket) -> None:
+        while True:
+            try:
+                client, _ = server.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(("127.0.0.1", self.target))
+            with self._lock:
+                self._conns += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(a: socket.socket, b: socket.socket) -> None:
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (a, b):
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+
+    def cut(self) -> None:
+        assert self._server is not None
+        # shutdown first: close() alone leaves a thread blocked in accept() accepting.
+        with contextlib.suppress(OSError):
+            self._server.shutdown(socket.SHUT_RDWR)
+        self._server.close()
+        with self._lock:
+            for s in self._conns:
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+                s.close()
+            self._conns.clear()
+
+
+def _link_cut(tmp_path: Path, cut_s: float) -> None:
+    base_port = free_port()
+    record = tmp_path / "site.mcap"
+    base = BaseStation("test", listen=(f"tcp/127.0.0.1:{base_port}",), port=0, record=record)
+    proxy = CuttableProxy(base_port)
+    link = FleetLink(
+        FleetSettings(site="test", robot="r1", connect=(f"tcp/127.0.0.1:{proxy.port}",))
+    )
+    sent = 0
+    try:
+        assert wait_for(lambda: len(list(link.session.info.routers_zid())) == 1)
+
+        def send(n: int) -> None:
+            nonlocal sent
+            for _ in range(n):
+                link.offer(
+                    "/robotd/status", "robotd.Status", json.dumps({"seq": sent}).encode(), sent
+                )
+                sent += 1
+                time.sleep(0.1)  # 10 Hz, the stream's status pace
+
+        send(10)
+        proxy.cut()
+        # The link is down: the robot's session has lost its router, and stays without.
+        assert wait_for(lambda: not list(link.session.info.routers_zid()), cut_s)
+        send(int(cut_s * 10))
+        assert not list(link.session.info.routers_zid())
+        proxy.restore()
+        restored = time.monotonic()
+        assert wait_for(lambda: len(list(link.session.info.routers_zid())) == 1, 10.0)
+        reconnect_s = time.monotonic() - restored
+        send(10)
+        assert wait_for(lambda: base.counts.robots.get("r1", 0) >= sent, 20.0), (base.counts, sent)
+    finally:
+        link.close()
+        proxy.cut()
+        base.close()
+    seqs = [
+        json.loads(message.data)["seq"]
+        for _, _, message in make_reader(record.open("rb")).iter_messages(topics=["/r1/status"])
+    ]
+    assert sorted(seqs) == list(range(sent)), seqs  # 0 lost after recovery
+    print(f"reconnected {reconnect_s:.2f} s after the link returned")  # a figure, not a bound
+
+
+def test_a_link_cut_for_5_s_loses_nothing_and_reconnects(tmp_path: Path) -> None:
+    _link_cut(tmp_path, 5.0)
+
+
+@pytest.mark.soak
+def test_a_link_cut_for_30_s_loses_nothing_and_reconnects(tmp_path: Path) -> None:
+    _link_cut(tmp_path, 30.0)
