@@ -46,6 +46,9 @@ class BaseCounts:
     robots: dict[str, int] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
     undecodable: int = 0
+    #: Per robot: (clock offset, robot minus base, ns; round trip, ns) of the best of the
+    #: last exchange (the one with the shortest round trip).
+    clocks: dict[str, tuple[int, int]] = field(default_factory=dict)
 
 
 class BaseStation:
@@ -144,6 +147,36 @@ class BaseStation:
                 self.counts.alive.discard(robot)
                 log.warning("base: robot gone robot=%s alive=%d", robot, len(self.counts.alive))
 
+    def measure_clocks(
+        self, exchanges: int = 5, timeout_s: float = 1.0
+    ) -> dict[str, tuple[int, int]]:
+        """Each live robot's clock offset, NTP's way: the base's time before and after a
+        query of the robot's clock; the offset is the robot's reading less the midpoint, from
+        the exchange with the shortest round trip (the least queueing). Kept in ``counts``."""
+        import time
+
+        best: dict[str, tuple[int, int]] = {}
+        for _ in range(exchanges):
+            sent = time.time_ns()
+            for reply in self.session.get(f"robotd/{self.site}/*/clock", timeout=timeout_s):
+                came = time.time_ns()
+                if reply.ok is None:
+                    continue
+                robot = str(reply.ok.key_expr).split("/")[2]
+                robot_ns = int.from_bytes(reply.ok.payload.to_bytes(), "little")
+                rtt = came - sent
+                offset = robot_ns - (sent + came) // 2
+                if robot not in best or rtt < best[robot][1]:
+                    best[robot] = (offset, rtt)
+        with self._lock:
+            self.counts.clocks.update(best)
+        for robot, (offset, rtt) in sorted(best.items()):
+            level = logging.WARNING if abs(offset) > 50_000_000 else logging.INFO
+            log.log(level, "base: clock robot=%s offset_ms=%.1f rtt_ms=%.1f%s", robot,
+                    offset / 1e6, rtt / 1e6, " (run chrony on robots and base)" if
+                    level == logging.WARNING else "")  # fmt: skip
+        return best
+
     def close(self) -> None:
         """Stop taking robots, close the site recording (its summary written), stop serving."""
         for closeable in (self.alive, self.subscriber):
@@ -231,6 +264,7 @@ def serve(
         signal.signal(sig, lambda *_: stop.set())
     print(f"base station for site {site}: viewers on ws://127.0.0.1:{station.port}", flush=True)
     while not stop.wait(10.0):
+        station.measure_clocks()
         c = station.counts
         log.info("base: alive=%s messages=%d", ",".join(sorted(c.alive)) or "none", c.messages)
     station.close()

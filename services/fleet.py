@@ -17,6 +17,9 @@ base station at all. Nothing is put from the event loop: :meth:`FleetLink.offer`
 a bounded queue (the oldest dropped, and counted, when the link is slower than the robot)
 and one thread puts, so a dead or slow base station cannot freeze a robot. Zenoh has no
 asyncio API; this needs none.
+
+``robotd/<site>/<robot>/clock`` answers a query with the robot's Unix epoch time in ns (8
+bytes): the base station's clock exchange, NTP's, to measure each robot's offset.
 """
 
 from __future__ import annotations
@@ -99,7 +102,9 @@ def fleet_topic(stream_topic: str) -> str:
 class FleetLink:
     """A robot's side of the fleet; :meth:`offer` is the live stream's tap."""
 
-    def __init__(self, settings: FleetSettings) -> None:
+    def __init__(self, settings: FleetSettings, *, clock_ns: Any = None) -> None:
+        import time
+
         import zenoh
 
         self.settings = settings
@@ -112,6 +117,9 @@ class FleetLink:
         self.token: Any = self.session.liveliness().declare_token(
             f"robotd/{settings.site}/alive/{settings.robot}"
         )
+        #: The robot's epoch clock (the daemon's: wall time, corrected as the TimeBase is).
+        self.clock_ns = clock_ns or time.time_ns
+        self.clock: Any = self.session.declare_queryable(f"{self.prefix}/clock", self._on_clock)
         self._publishers: dict[str, Any] = {}
         self._queue: deque[tuple[str, str, bytes, int]] = deque(maxlen=QUEUE_MESSAGES)
         self._wake = threading.Condition()
@@ -120,6 +128,9 @@ class FleetLink:
         self._thread = threading.Thread(target=self._serve, name="robotd-fleet", daemon=True)
         self._thread.start()
         log.info("fleet link up key=%s connect=%s", self.prefix, ",".join(settings.connect))
+
+    def _on_clock(self, query: Any) -> None:
+        query.reply(f"{self.prefix}/clock", int(self.clock_ns()).to_bytes(8, "little"))
 
     def offer(self, topic: str, schema: str, payload: bytes, stamp_ns: int) -> None:
         """Queue one stream message (never blocks; the oldest is dropped when full)."""
@@ -175,6 +186,7 @@ class FleetLink:
             self._wake.notify()
         self._thread.join(timeout_s)
         try:
+            self.clock.undeclare()
             self.token.undeclare()
             for publisher in self._publishers.values():
                 publisher.undeclare()

@@ -317,3 +317,27 @@ def test_a_link_cut_for_5_s_loses_nothing_and_reconnects(tmp_path: Path) -> None
 @pytest.mark.soak
 def test_a_link_cut_for_30_s_loses_nothing_and_reconnects(tmp_path: Path) -> None:
     _link_cut(tmp_path, 30.0)
+
+
+def test_the_base_station_measures_each_robots_clock_offset() -> None:
+    """r1's clock runs 1.5 s ahead, r2's is the machine's: the NTP-style exchange finds both
+    (loopback: the round trip is a millisecond or so, the offset good to half of it)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    base = BaseStation("test", listen=(endpoint,), port=0)
+    ahead = FleetLink(
+        FleetSettings(site="test", robot="r1", connect=(endpoint,)),
+        clock_ns=lambda: time.time_ns() + 1_500_000_000,
+    )
+    same = FleetLink(FleetSettings(site="test", robot="r2", connect=(endpoint,)))
+    try:
+        assert wait_for(lambda: len(base.measure_clocks(exchanges=1)) == 2)
+        clocks = base.measure_clocks()
+        print("clocks (offset ns, round trip ns):", clocks)
+    finally:
+        ahead.close()
+        same.close()
+        base.close()
+    offset, rtt = clocks["r1"]
+    assert abs(offset - 1_500_000_000) <= max(rtt, 2_000_000), clocks
+    offset, rtt = clocks["r2"]
+    assert abs(offset) <= max(rtt, 2_000_000), clocks
