@@ -26,6 +26,8 @@ import logging
 import sys
 import tempfile
 import threading
+import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,8 @@ class BaseCounts:
     robots: dict[str, int] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
     undecodable: int = 0
+    #: Per robot: payload bytes received.
+    bytes: dict[str, int] = field(default_factory=dict)
     #: Per robot: (clock offset, robot minus base, ns; round trip, ns) of the best of the
     #: last exchange (the one with the shortest round trip).
     clocks: dict[str, tuple[int, int]] = field(default_factory=dict)
@@ -72,6 +76,10 @@ class BaseStation:
         self.counts = BaseCounts()
         self._lock = threading.Lock()
         self._channels: dict[str, Any] = {}
+        #: Each robot's newest map (foxglove.Grid bytes).
+        self.maps: dict[str, bytes] = {}
+        #: Receipt less the robot's stamp, ns (the newest 10,000): latency plus clock offset.
+        self.latency: deque[int] = deque(maxlen=10_000)
         self.context = foxglove.Context()
         self.server = foxglove.start_server(
             name=f"robotd base {site}", host="127.0.0.1", port=port, context=self.context
@@ -114,9 +122,15 @@ class BaseStation:
                         schema, exc)  # fmt: skip
             return
         channel.log(sample.payload.to_bytes(), log_time=stamp_ns)
+        if stamp_ns is not None:  # the robot's reading to the viewers: the robot's clock
+            self.latency.append(time.time_ns() - stamp_ns)
+        payload = sample.payload.to_bytes()
         with self._lock:
             self.counts.messages += 1
             self.counts.robots[robot] = self.counts.robots.get(robot, 0) + 1
+            self.counts.bytes[robot] = self.counts.bytes.get(robot, 0) + len(payload)
+            if topic == "map":  # the newest of each robot's maps, for the site map
+                self.maps[robot] = payload
 
     def _channel(self, topic: str, schema_name: str) -> Any:
         with self._lock:
@@ -189,12 +203,13 @@ class BaseStation:
                  dict(self.counts.robots))  # fmt: skip
 
 
-#: What a robot may do on its own keys: publish (and reply to history queries from its
-#: cache), hold its liveliness token, and the advanced publisher's own bookkeeping.
-_ROBOT_MESSAGES = [
-    "put", "delete", "declare_queryable", "reply", "query", "declare_subscriber",
-    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
-]  # fmt: skip
+#: What a robot may send the base station (ingress), on its own keys only: samples, replies
+#: from its cache and its clock, its liveliness token.
+_ROBOT_SENDS = ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
+#: What the base station's side may send a robot (egress), on the site's keys: its
+#: subscriptions (with wildcards, robotd/<site>/*/**), queries for history and clocks.
+_BASE_SENDS = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query",
+               "put", "reply", "liveliness_token", "declare_queryable"]  # fmt: skip
 
 
 def _restrict(config: Any, site: str, users: dict[str, str], folder: Path) -> None:
@@ -208,17 +223,15 @@ def _restrict(config: Any, site: str, users: dict[str, str], folder: Path) -> No
     dictionary.write_text("".join(f"{r}:{p}\n" for r, p in users.items()))
     config.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": str(dictionary)}))
     rules = [
-        {
-            "id": f"own-{robot}",
-            "messages": _ROBOT_MESSAGES,
-            "flows": ["ingress", "egress"],
-            "permission": "allow",
-            "key_exprs": [f"robotd/{site}/{robot}/**", f"robotd/{site}/alive/{robot}", "@adv/**"],
-        }
+        {"id": f"sends-{robot}", "messages": _ROBOT_SENDS, "flows": ["ingress"],
+         "permission": "allow",
+         "key_exprs": [f"robotd/{site}/{robot}/**", f"robotd/{site}/alive/{robot}", "@adv/**"]}
         for robot in users
-    ]
+    ]  # fmt: skip
+    rules.append({"id": "base", "messages": _BASE_SENDS, "flows": ["egress"],
+                  "permission": "allow", "key_exprs": [f"robotd/{site}/**", "@adv/**"]})  # fmt: skip
     subjects = [{"id": robot, "usernames": [robot]} for robot in users]
-    policies = [{"rules": [f"own-{robot}"], "subjects": [robot]} for robot in users]
+    policies = [{"rules": [f"sends-{robot}", "base"], "subjects": [robot]} for robot in users]
     access = {"enabled": True, "default_permission": "deny", "rules": rules,
               "subjects": subjects, "policies": policies}  # fmt: skip
     config.insert_json5("access_control", json.dumps(access))

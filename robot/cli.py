@@ -61,6 +61,16 @@ def _version() -> str:
         return "unknown"
 
 
+def _scenario_name(text: str) -> str:
+    from robot.sim.scenarios import scenario
+
+    try:
+        scenario(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _global_options(parser: argparse.ArgumentParser, *, top: bool) -> None:
     """--config, --log-level, --log-format: accepted before the subcommand or after it (on a
     subcommand the defaults are suppressed, so a value given before is kept)."""
@@ -120,7 +130,10 @@ def _parser() -> argparse.ArgumentParser:
     sim = commands.add_parser(
         "sim", help="run the daemon against the simulated robot in a simulated world"
     )
-    sim.add_argument("--scenario", default="room", choices=list(SCENARIOS))
+    sim.add_argument("--scenario", default="room", type=_scenario_name,
+                     help=f"one of {', '.join(SCENARIOS)} (default room)")  # fmt: skip
+    sim.add_argument("--fleet", type=_number(1, 16, int), metavar="N",
+                     help="N simulated robots (each its own process) and a base station")  # fmt: skip
     sim.add_argument(
         "--out", metavar="DIR", help="output directory (default: ./robotd-out/<scenario>-<time>/)"
     )
@@ -317,6 +330,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"{args.file}: OK")
         return EXIT_OK
     config = _load(args)
+    if args.command == "sim" and args.fleet:
+        import json
+
+        from robot.fleet_sim import run_fleet
+
+        out = Path(args.out) if args.out else None
+        fleet = run_fleet(config, args.fleet, out_dir=out, seed=args.seed, short=args.short)
+        print(json.dumps(fleet))
+        return EXIT_OK
     if args.command == "sim":
         from robot.simulate import run_sim
 

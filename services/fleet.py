@@ -39,6 +39,10 @@ log = logging.getLogger("robotd.fleet")
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 #: Messages waiting for the fleet thread at most (about 10 s of every topic).
 QUEUE_MESSAGES = 2000
+#: The most often each of these goes to the base station, seconds of the robot's clock. The
+#: stream sends a URG's map every second: 100 kB/s for a 24 x 13 m map at 4 cm, where a
+#: base station merging maps needs one every few seconds (measured in bench/fleet.py).
+THROTTLE_S = {"/robotd/map": 5.0, "/robotd/map_path": 5.0, "/robotd/camera": 1.0}
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,8 @@ class FleetLink:
         self._queue: deque[tuple[str, str, bytes, int]] = deque(maxlen=QUEUE_MESSAGES)
         self._wake = threading.Condition()
         self._closed = False
-        self.offered = self.sent = self.dropped = self.failed = 0
+        self.offered = self.sent = self.dropped = self.failed = self.thinned = 0
+        self._last_ns: dict[str, int] = {}
         self._thread = threading.Thread(target=self._serve, name="robotd-fleet", daemon=True)
         self._thread.start()
         log.info("fleet link up key=%s connect=%s", self.prefix, ",".join(settings.connect))
@@ -133,7 +138,15 @@ class FleetLink:
         query.reply(f"{self.prefix}/clock", int(self.clock_ns()).to_bytes(8, "little"))
 
     def offer(self, topic: str, schema: str, payload: bytes, stamp_ns: int) -> None:
-        """Queue one stream message (never blocks; the oldest is dropped when full)."""
+        """Queue one stream message (never blocks; the oldest is dropped when full), unless
+        its topic is throttled (:data:`THROTTLE_S`) and it came too soon after the last."""
+        every = THROTTLE_S.get(topic)
+        if every is not None:
+            last = self._last_ns.get(topic)
+            if last is not None and 0 <= stamp_ns - last < every * 1e9:
+                self.thinned += 1
+                return
+            self._last_ns[topic] = stamp_ns
         with self._wake:
             if len(self._queue) == self._queue.maxlen:
                 self.dropped += 1

@@ -179,12 +179,20 @@ def test_robots_log_in_and_each_publishes_under_its_own_name_only(tmp_path: Path
     )
     try:
         assert wait_for(lambda: len(list(good.session.info.routers_zid())) == 1)
-        for i in range(5):
+        i = 0
+
+        def streaming() -> bool:  # all three stream at 20 Hz, as robots do
+            nonlocal i
             for each in (good, wrong, impostor):
                 each.offer("/robotd/pose", "foxglove.PoseInFrame", b"", i)
-        good.session.put("robotd/test/r2/pose", b"spoofed")  # r1's session, r2's key
-        assert wait_for(lambda: base.counts.robots.get("r1", 0) >= 5), base.counts
-        time.sleep(1.0)  # time for anything that should not arrive to arrive
+            good.session.put("robotd/test/r2/pose", b"spoofed")  # r1's session, r2's key
+            i += 1
+            return base.counts.robots.get("r1", 0) >= 20
+
+        assert wait_for(streaming), base.counts
+        for _ in range(20):  # a second more for anything that should not arrive to arrive
+            streaming()
+            time.sleep(0.05)
         assert not list(wrong.session.info.routers_zid())  # refused at login
     finally:
         for each in (good, wrong, impostor):
@@ -341,3 +349,25 @@ def test_the_base_station_measures_each_robots_clock_offset() -> None:
     assert abs(offset - 1_500_000_000) <= max(rtt, 2_000_000), clocks
     offset, rtt = clocks["r2"]
     assert abs(offset) <= max(rtt, 2_000_000), clocks
+
+
+def test_a_simulated_fleet_of_three_maps_the_hall_into_one_site_map(tmp_path: Path) -> None:
+    """``robotd sim --fleet 3``: three robot processes, one base station, loopback only.
+    Every robot finishes and reaches the base station within the traffic bound, and
+    registration brings the robots' placements nearer the truth, on average, than the start
+    poses they were configured with (bench/fleet.py has the figures for five)."""
+    from robot.config import load_config
+    from robot.fleet_sim import run_fleet
+
+    summary = run_fleet(load_config(None), 3, out_dir=tmp_path, seed=0, short=True)
+    assert summary["exit_codes"] == [0, 0, 0]
+    assert set(summary["messages"]) == {"r1", "r2", "r3"}
+    assert all(0 < kb <= 100 for kb in summary["traffic_kb_per_simulated_s"].values()), summary
+    # Registration, trusted matches only, brings the robots nearer their true places.
+    alignments = list(summary["alignment"].values())
+    configured = sum(a["configured_m_deg"][0] for a in alignments) / len(alignments)
+    registered = sum(a["registered_m_deg"][0] for a in alignments) / len(alignments)
+    assert registered < configured, summary
+    assert all(a["registered_m_deg"][1] < 1.0 for a in alignments), summary
+    assert summary["site_map"]["occupied_cells"] > 1000
+    assert (tmp_path / "site.mcap").stat().st_size > 0

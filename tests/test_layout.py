@@ -60,7 +60,7 @@ ROBOT_LAYERS = [
     # the fleet's base station: no robot below it, only the fleet's services
     {"robot.base"},
     # the simulation runner (above the daemon it drives) and the command line
-    {"robot.simulate"},
+    {"robot.simulate", "robot.fleet_sim"},
     {"robot.cli", "robot.__main__"},
 ]  # fmt: skip
 

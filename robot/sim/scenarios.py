@@ -242,7 +242,22 @@ SCENARIOS = {
 }  # fmt: skip
 
 
+def _region(hall: Scenario, k: int, n: int) -> Scenario:
+    """Robot ``k`` of ``n`` in the hall: a strip of its own, 25 / n m wide, crossed south to
+    north through three stations; a URG, whose 5.6 m reaches into the neighbours' strips."""
+    x = (k + 0.5) * 25.0 / n
+    stations = [(x, 3.0), (x, 10.0), (x, 17.0)]
+    return dataclasses.replace(hall, name=f"hall@{k}/{n}", stations=stations, urg=True,
+                               description=f"the hall, strip {k + 1} of {n}")  # fmt: skip
+
+
 def scenario(name: str, seed: int = 0) -> Scenario:
+    """A named scenario; ``hall@K/N`` is robot K's strip of the hall in a fleet of N."""
+    base, _, region = name.partition("@")
+    if base == "hall" and region:
+        k, _, n = region.partition("/")
+        if k.isdigit() and n.isdigit() and 0 <= int(k) < int(n) <= 16:
+            return _region(_hall(seed), int(k), int(n))
     try:
         build = SCENARIOS[name]
     except KeyError:

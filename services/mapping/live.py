@@ -127,7 +127,9 @@ class LiveMapping:
             math.degrees(math.remainder(corrected[2] - pose[2], 2 * math.pi)),
         )
         # Stamped when sent: the map as it stands now (the station's time is in the log).
-        await self._publish(grid, corrected, int(asyncio.get_running_loop().time() * 1e9))
+        # With a URG its map is the one on the stream: two maps on one topic would alternate.
+        if self.urg.mapper is None:
+            await self._publish(grid, corrected, int(asyncio.get_running_loop().time() * 1e9))
 
     def _close_loops(self) -> tuple[int, int, int, int] | None:
         """The URG map's due loop search (on the worker): (closures now, accepted in all,

@@ -1,0 +1,173 @@
+"""``robotd sim --fleet N``: N simulated robots and a base station on one machine.
+
+Each robot is its own ``robotd sim`` process in its own strip of the hall (``hall@K/N``),
+with a URG and its fleet link on; the base station (:class:`robot.base.BaseStation`) runs
+in this process, over loopback only (an explicit ``tcp/127.0.0.1`` endpoint, scouting
+off). When every robot is done, the robots' maps are merged into one site map. Each robot's
+frame is placed by its start pose as a user would configure it (the true one, off by a
+drawn 10-20 cm; its heading the compass's, within 0.5 degrees), then registered by matching
+against the others' maps
+(:mod:`services.mapping.merge`). The summary compares the site map with the hall's true
+walls and each placement with the truth, and counts each robot's traffic and the latency
+from a robot's reading to the base station's viewers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.base import BaseStation
+from robot.config import Config
+from robot.sim.scenarios import scenario
+from services.export import atomic_write, default_out_dir
+from services.mapping.corrections import correction
+from services.mapping.mapper import Pose, relative
+from services.mapping.merge import RobotMap, decode_grid, merge, occupied_points, register
+
+SITE = "sim"
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _robot_config(endpoint: str, robot: str) -> str:
+    return (
+        f'[fleet]\nenabled = true\nsite = "{SITE}"\nrobot = "{robot}"\nconnect = ["{endpoint}"]\n'
+        "[stream]\nport = 0\n"
+    )
+
+
+def run_fleet(
+    base_config: Config, n: int, *, out_dir: Path | None, seed: int, short: bool
+) -> dict[str, Any]:
+    """Run the fleet to completion; the summary (also ``summary.json`` in ``out_dir``)."""
+    del base_config  # each robot reads its own configuration file
+    out = out_dir or default_out_dir(f"fleet{n}")
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    station = BaseStation(SITE, listen=(endpoint,), port=0, record=out / "site.mcap")
+    started = time.monotonic()
+    robots = [f"r{k + 1}" for k in range(n)]
+    processes = []
+    try:
+        for k, robot in enumerate(robots):
+            config = out / f"{robot}.toml"
+            config.write_text(_robot_config(endpoint, robot))
+            command = [sys.executable, "-m", "robot.cli", "--config", str(config),
+                       "--log-format", "plain", "sim", "--scenario", f"hall@{k}/{n}",
+                       "--seed", str(seed + k), "--out", str(out / robot)]  # fmt: skip
+            if short:
+                command.append("--short")
+            log = (out / f"{robot}.log").open("w")
+            processes.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
+        codes = [p.wait(timeout=1800) for p in processes]
+        time.sleep(1.0)  # the last messages in flight
+        wall_s = time.monotonic() - started
+        summary = _summarise(station, robots, n, seed, codes, wall_s, out)
+    finally:
+        for p in processes:
+            if p.poll() is None:
+                p.kill()
+        station.close()
+    atomic_write(out / "summary.json", (json.dumps(summary, indent=1) + "\n").encode())
+    return summary
+
+
+#: A match scoring less than this (mean likelihood under the robot's walls) is not
+#: trusted: the robot keeps the placement it had (r2 of three matched at 0.25, 37 cm off).
+MIN_MATCH_SCORE = 0.5
+
+
+def _registered(robot: RobotMap, others: RobotMap, guess: Pose) -> tuple[Pose, float]:
+    placed, score = register(robot, others, guess)
+    return (placed if score >= MIN_MATCH_SCORE else guess), score
+
+
+def _summarise(
+    station: BaseStation,
+    robots: list[str],
+    n: int,
+    seed: int,
+    codes: list[int],
+    wall_s: float,
+    out: Path,
+) -> dict[str, Any]:
+    rng = random.Random(seed)
+    truth: dict[str, Pose] = {}
+    configured: dict[str, Pose] = {}
+    for k, robot in enumerate(robots):
+        x, y = scenario(f"hall@{k}/{n}", seed + k).stations[0]
+        truth[robot] = (x, y, 0.0)  # the daemon's frame: its start, axes east and north
+        # Measured with a tape (10-20 cm), its heading the compass's (within 0.5 degrees).
+        r, bearing = rng.uniform(0.1, 0.2), rng.uniform(-math.pi, math.pi)
+        dth = math.radians(rng.uniform(-0.5, 0.5))
+        configured[robot] = (x + r * math.cos(bearing), y + r * math.sin(bearing), dth)
+    maps: dict[str, RobotMap] = {r: decode_grid(b) for r, b in station.maps.items()}
+    placed = dict(configured)
+    scores: dict[str, float] = {}
+    # Each robot in turn against those registered before it (the first stays as configured):
+    # a robot not yet registered is still decimetres off and would pull the match away.
+    done = [r for r in robots[:1] if r in maps]
+    for robot in robots[1:]:
+        if robot not in maps or not done:
+            continue
+        rest = merge({r: maps[r] for r in done}, placed, maps[robot].resolution)
+        placed[robot], scores[robot] = _registered(maps[robot], rest, configured[robot])
+        done.append(robot)
+    # Then each against all the others, now all near their places (twice: each pass moves
+    # the next robot's reference less).
+    for _ in range(2):
+        for robot in done[1:]:
+            rest = merge({r: maps[r] for r in done if r != robot}, placed, maps[robot].resolution)
+            placed[robot], scores[robot] = _registered(maps[robot], rest, placed[robot])
+    # The site frame is the first robot's as configured: compare relative placements.
+    anchor = robots[0]
+
+    def error(poses: dict[str, Pose], robot: str) -> tuple[float, float]:
+        got = relative(poses[anchor], poses[robot])
+        want = relative(truth[anchor], truth[robot])
+        d = relative(want, got)
+        return math.hypot(d[0], d[1]), abs(math.degrees(d[2]))
+
+    world = scenario("hall", seed).world
+    summary: dict[str, Any] = {"robots": n, "exit_codes": codes, "wall_time_s": round(wall_s, 1)}
+    if maps:
+        site = merge(maps, placed, next(iter(maps.values())).resolution)
+        # Back into the true frame through the first robot, to score against the walls.
+        shift = correction(placed[anchor], truth[anchor])
+        pts = occupied_points(site)
+        c, s = math.cos(shift[2]), math.sin(shift[2])
+        xy = np.stack((c * pts[:, 0] - s * pts[:, 1] + shift[0],
+                       s * pts[:, 0] + c * pts[:, 1] + shift[1]), axis=-1)  # fmt: skip
+        near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
+        summary["site_map"] = {"occupied_cells": len(pts),
+                               "within_6_cm_of_a_wall": round(float(near.mean()), 4)}  # fmt: skip
+        (out / "site_map.npy").write_bytes(site.cells.tobytes())
+    summary["alignment"] = {
+        r: {"configured_m_deg": [round(v, 4) for v in error(configured, r)],
+            "registered_m_deg": [round(v, 4) for v in error(placed, r)],
+            "score": round(scores.get(r, 0.0), 3)}
+        for r in robots[1:] if r in maps
+    }  # fmt: skip
+    # Per second of the robot's simulated mission (the simulator runs faster than that).
+    traffic = {}
+    for robot, sent in station.counts.bytes.items():
+        robot_summary = out / robot / "summary.json"
+        sim_s = json.loads(robot_summary.read_text())["sim_time_s"] if robot_summary.exists() else 0
+        traffic[robot] = round(sent / 1024 / sim_s, 1) if sim_s else None
+    summary["traffic_kb_per_simulated_s"] = traffic
+    summary["messages"] = dict(station.counts.robots)
+    return summary
