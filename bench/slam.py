@@ -125,11 +125,7 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         "log": log,
         "mode": mode,
         "mapper": mapper,
-        "scans": len(scans),
-        "wall_s": wall,
-        "ms_median": float(np.median(seconds) * 1e3),
-        "ms_p99": float(np.percentile(seconds, 99) * 1e3),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        **timings(seconds, wall),
         "all": errors(result.all),
         "local": errors(result.local),
         "revisit": errors(result.revisit),
@@ -182,9 +178,12 @@ def speed_exp2(mapper: str) -> dict[str, Any]:
             slam.update(lidar, odo)
             times.append(time.perf_counter() - t0)
         wall, seconds = time.perf_counter() - started, np.array(times)
+    return {"log": "exp2", "mapper": mapper, **timings(seconds, wall)}
+
+
+def timings(seconds: np.ndarray[Any, Any], wall: float) -> dict[str, Any]:
+    """One run's speed: scans, wall time, ms per scan (median, p99), this process's peak RSS."""
     return {
-        "log": "exp2",
-        "mapper": mapper,
         "scans": len(seconds),
         "wall_s": wall,
         "ms_median": float(np.median(seconds) * 1e3),
