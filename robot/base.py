@@ -34,8 +34,14 @@ from typing import Any
 
 import foxglove
 import foxglove.messages
+import numpy as np
+from foxglove.channels import GridChannel
+from foxglove.messages import Grid, PackedElementField, PackedElementFieldNumericType, Vector2
 
 from services.fleet import NAME, session_config
+from services.foxglove_messages import planar_pose, timestamp
+from services.mapping.mapper import Pose
+from services.mapping.merge import RobotMap, decode_grid, merge, place
 from services.schemas import STATUS_SCHEMA
 
 log = logging.getLogger("robotd.base")
@@ -66,6 +72,8 @@ class BaseStation:
         port: int = 8765,
         record: Path | None = None,
         users: dict[str, str] | None = None,
+        starts: dict[str, Pose] | None = None,
+        merge_every_s: float | None = None,
     ) -> None:
         import zenoh
         import zenoh.ext as ze
@@ -104,6 +112,17 @@ class BaseStation:
         self.alive: Any = self.session.liveliness().declare_subscriber(
             f"robotd/{site}/alive/*", self._on_alive, history=True
         )
+        #: Each robot's frame in the site frame as configured (x, y metres, yaw rad).
+        self.starts = dict(starts or {})
+        #: As registered by the last merge, and the score of each robot's last match.
+        self.placements: dict[str, Pose] = {}
+        self.match_scores: dict[str, float] = {}
+        self.site_channel = GridChannel("/site/map", context=self.context)
+        self.placement_channel = foxglove.Channel("/site/placements", context=self.context)
+        self._merging = threading.Event()
+        if merge_every_s:
+            threading.Thread(target=self._merge_loop, args=(merge_every_s,), daemon=True,
+                             name="robotd-base-merge").start()  # fmt: skip
         log.info("base station up site=%s listen=%s port=%d", site, ",".join(listen), self.port)
 
     def _on_sample(self, sample: Any) -> None:
@@ -191,8 +210,49 @@ class BaseStation:
                     level == logging.WARNING else "")  # fmt: skip
         return best
 
+    def site_map(self) -> RobotMap | None:
+        """The robots' newest maps, registered from their configured starts and merged
+        (:mod:`services.mapping.merge`); robots with no configured start are left out."""
+        with self._lock:
+            payloads = dict(self.maps)
+        maps = {r: decode_grid(p) for r, p in payloads.items() if r in self.starts}
+        if not maps:
+            return None
+        order = sorted(maps, key=lambda r: (len(r), r))  # r2 before r10
+        self.placements, self.match_scores = place(maps, self.starts, order)
+        return merge(maps, self.placements, maps[order[0]].resolution)
+
+    def publish_site_map(self) -> RobotMap | None:
+        """Merge now; the site map to the viewers (``/site/map``, ``/site/placements``) and
+        to the robots (``robotd/<site>/map``, foxglove.Grid bytes, and ``.../placements``)."""
+        site = self.site_map()
+        if site is None:
+            return None
+        now = time.time_ns()
+        cols = site.cells.shape[1]
+        grid = Grid(timestamp=timestamp(now), frame_id="site", pose=planar_pose(*site.origin),
+                    column_count=cols, cell_size=Vector2(x=site.resolution, y=site.resolution),
+                    row_stride=cols, cell_stride=1,
+                    fields=[PackedElementField(name="occupancy", offset=0,
+                                               type=PackedElementFieldNumericType.Uint8)],
+                    data=np.ascontiguousarray(site.cells).tobytes())  # fmt: skip
+        placements = {r: list(p) for r, p in self.placements.items()}
+        self.site_channel.log(grid, log_time=now)
+        self.placement_channel.log(placements, log_time=now)
+        self.session.put(f"robotd/{self.site}/map", grid.encode())
+        self.session.put(f"robotd/{self.site}/placements", json.dumps(placements).encode())
+        return site
+
+    def _merge_loop(self, every_s: float) -> None:
+        while not self._merging.wait(every_s):
+            try:
+                self.publish_site_map()
+            except Exception as exc:  # a bad map from one robot must not stop the base
+                log.warning("base: site map not merged error=%s", exc)
+
     def close(self) -> None:
         """Stop taking robots, close the site recording (its summary written), stop serving."""
+        self._merging.set()
         for closeable in (self.alive, self.subscriber):
             closeable.undeclare()
         self.session.close()

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from robot.base import BaseStation
@@ -32,7 +33,7 @@ from robot.sim.scenarios import scenario
 from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.mapper import Pose, relative
-from services.mapping.merge import RobotMap, decode_grid, merge, occupied_points, register
+from services.mapping.merge import RobotMap, occupied_points
 
 SITE = "sim"
 
@@ -58,9 +59,11 @@ def run_fleet(
     out = out_dir or default_out_dir(f"fleet{n}")
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    station = BaseStation(SITE, listen=(endpoint,), port=0, record=out / "site.mcap")
-    started = time.monotonic()
     robots = [f"r{k + 1}" for k in range(n)]
+    truth, configured = _starts(robots, n, seed)
+    station = BaseStation(SITE, listen=(endpoint,), port=0, record=out / "site.mcap",
+                          starts=configured)  # fmt: skip
+    started = time.monotonic()
     processes = []
     try:
         for k, robot in enumerate(robots):
@@ -76,7 +79,8 @@ def run_fleet(
         codes = [p.wait(timeout=1800) for p in processes]
         time.sleep(1.0)  # the last messages in flight
         wall_s = time.monotonic() - started
-        summary = _summarise(station, robots, n, seed, codes, wall_s, out)
+        site = station.publish_site_map()  # into the site recording too
+        summary = _summarise(station, site, robots, truth, configured, seed, codes, wall_s, out)
     finally:
         for p in processes:
             if p.poll() is None:
@@ -86,53 +90,35 @@ def run_fleet(
     return summary
 
 
-#: A match scoring less than this (mean likelihood under the robot's walls) is not
-#: trusted: the robot keeps the placement it had (r2 of three matched at 0.25, 37 cm off).
-MIN_MATCH_SCORE = 0.5
-
-
-def _registered(robot: RobotMap, others: RobotMap, guess: Pose) -> tuple[Pose, float]:
-    placed, score = register(robot, others, guess)
-    return (placed if score >= MIN_MATCH_SCORE else guess), score
-
-
-def _summarise(
-    station: BaseStation,
-    robots: list[str],
-    n: int,
-    seed: int,
-    codes: list[int],
-    wall_s: float,
-    out: Path,
-) -> dict[str, Any]:
+def _starts(robots: list[str], n: int, seed: int) -> tuple[dict[str, Pose], dict[str, Pose]]:
+    """Each robot's true start (its daemon's frame: the start, axes east and north) and the
+    start a user would configure: measured with a tape (10-20 cm off), the compass's heading
+    (within 0.5 degrees)."""
     rng = random.Random(seed)
     truth: dict[str, Pose] = {}
     configured: dict[str, Pose] = {}
     for k, robot in enumerate(robots):
         x, y = scenario(f"hall@{k}/{n}", seed + k).stations[0]
-        truth[robot] = (x, y, 0.0)  # the daemon's frame: its start, axes east and north
-        # Measured with a tape (10-20 cm), its heading the compass's (within 0.5 degrees).
+        truth[robot] = (x, y, 0.0)
         r, bearing = rng.uniform(0.1, 0.2), rng.uniform(-math.pi, math.pi)
         dth = math.radians(rng.uniform(-0.5, 0.5))
         configured[robot] = (x + r * math.cos(bearing), y + r * math.sin(bearing), dth)
-    maps: dict[str, RobotMap] = {r: decode_grid(b) for r, b in station.maps.items()}
-    placed = dict(configured)
-    scores: dict[str, float] = {}
-    # Each robot in turn against those registered before it (the first stays as configured):
-    # a robot not yet registered is still decimetres off and would pull the match away.
-    done = [r for r in robots[:1] if r in maps]
-    for robot in robots[1:]:
-        if robot not in maps or not done:
-            continue
-        rest = merge({r: maps[r] for r in done}, placed, maps[robot].resolution)
-        placed[robot], scores[robot] = _registered(maps[robot], rest, configured[robot])
-        done.append(robot)
-    # Then each against all the others, now all near their places (twice: each pass moves
-    # the next robot's reference less).
-    for _ in range(2):
-        for robot in done[1:]:
-            rest = merge({r: maps[r] for r in done if r != robot}, placed, maps[robot].resolution)
-            placed[robot], scores[robot] = _registered(maps[robot], rest, placed[robot])
+    return truth, configured
+
+
+def _summarise(
+    station: BaseStation,
+    site: RobotMap | None,
+    robots: list[str],
+    truth: dict[str, Pose],
+    configured: dict[str, Pose],
+    seed: int,
+    codes: list[int],
+    wall_s: float,
+    out: Path,
+) -> dict[str, Any]:
+    placed = {**configured, **station.placements}
+    scores = station.match_scores
     # The site frame is the first robot's as configured: compare relative placements.
     anchor = robots[0]
 
@@ -143,9 +129,9 @@ def _summarise(
         return math.hypot(d[0], d[1]), abs(math.degrees(d[2]))
 
     world = scenario("hall", seed).world
-    summary: dict[str, Any] = {"robots": n, "exit_codes": codes, "wall_time_s": round(wall_s, 1)}
-    if maps:
-        site = merge(maps, placed, next(iter(maps.values())).resolution)
+    summary: dict[str, Any] = {"robots": len(robots), "exit_codes": codes,
+                               "wall_time_s": round(wall_s, 1)}  # fmt: skip
+    if site is not None:
         # Back into the true frame through the first robot, to score against the walls.
         shift = correction(placed[anchor], truth[anchor])
         pts = occupied_points(site)
@@ -155,12 +141,12 @@ def _summarise(
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
         summary["site_map"] = {"occupied_cells": len(pts),
                                "within_6_cm_of_a_wall": round(float(near.mean()), 4)}  # fmt: skip
-        (out / "site_map.npy").write_bytes(site.cells.tobytes())
+        atomic_write(out / "site_map.png", _picture(site))
     summary["alignment"] = {
         r: {"configured_m_deg": [round(v, 4) for v in error(configured, r)],
             "registered_m_deg": [round(v, 4) for v in error(placed, r)],
             "score": round(scores.get(r, 0.0), 3)}
-        for r in robots[1:] if r in maps
+        for r in robots[1:] if r in station.placements
     }  # fmt: skip
     # Per second of the robot's simulated mission (the simulator runs faster than that).
     traffic = {}
@@ -171,3 +157,15 @@ def _summarise(
     summary["traffic_kb_per_simulated_s"] = traffic
     summary["messages"] = dict(station.counts.robots)
     return summary
+
+
+def _picture(site: RobotMap) -> bytes:
+    """The site map as a PNG: walls black, free white, unknown grey, north up."""
+    cells = site.cells
+    image = np.full(cells.shape, 205, dtype=np.uint8)
+    image[(cells != 255) & (cells >= 65)] = 0
+    image[(cells != 255) & (cells <= 25)] = 254
+    ok, png = cv2.imencode(".png", image[::-1])
+    if not ok:  # pragma: no cover
+        raise ValueError("the site map could not be encoded")
+    return bytes(png.tobytes())

@@ -370,4 +370,8 @@ def test_a_simulated_fleet_of_three_maps_the_hall_into_one_site_map(tmp_path: Pa
     assert registered < configured, summary
     assert all(a["registered_m_deg"][1] < 1.0 for a in alignments), summary
     assert summary["site_map"]["occupied_cells"] > 1000
-    assert (tmp_path / "site.mcap").stat().st_size > 0
+    # The site map went to the viewers, into the site recording, with the placements.
+    with (tmp_path / "site.mcap").open("rb") as f:
+        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
+    assert {"/site/map", "/site/placements", "/r1/map", "/r3/pose"} <= topics, topics
+    assert (tmp_path / "site_map.png").stat().st_size > 0

@@ -159,3 +159,35 @@ def register(
                                         prior_weight_theta=theta_weight))  # fmt: skip
     found = matcher.match(field, pts[:: max(1, len(pts) // 3000)], guess, prior=guess)
     return found.pose, found.score
+
+
+#: A match scoring less than this (mean likelihood under the robot's walls) is not
+#: trusted: the robot keeps the placement it had (r2 of three matched at 0.25, 37 cm off).
+MIN_MATCH_SCORE = 0.5
+
+
+def place(
+    maps: dict[str, RobotMap], configured: dict[str, Pose], order: list[str]
+) -> tuple[dict[str, Pose], dict[str, float]]:
+    """Every robot's placement in the site frame (the first in ``order`` stays as
+    configured), and its last match's score. Each robot in turn is registered against those
+    placed before it (one not yet registered is still decimetres off and would pull the match
+    away), then twice against all the others."""
+    placed = dict(configured)
+    scores: dict[str, float] = {}
+
+    def registered(robot: str, among: list[str], guess: Pose) -> None:
+        rest = merge({r: maps[r] for r in among}, placed, maps[robot].resolution)
+        pose, scores[robot] = register(maps[robot], rest, guess)
+        if scores[robot] >= MIN_MATCH_SCORE:
+            placed[robot] = pose
+
+    done = [r for r in order[:1] if r in maps]
+    for robot in order[1:]:
+        if robot in maps and robot in configured and done:
+            registered(robot, done, configured[robot])
+            done.append(robot)
+    for _ in range(2):
+        for robot in done[1:]:
+            registered(robot, [r for r in done if r != robot], placed[robot])
+    return placed, scores
