@@ -319,13 +319,15 @@ def serve(
     port: int,
     record: Path | None,
     users_file: Path | None = None,
+    starts: dict[str, Pose] | None = None,
 ) -> int:
     """``robotd base``: serve until SIGTERM or SIGINT; the exit status."""
     import signal
 
     try:
         users = read_users(users_file) if users_file is not None else None
-        station = BaseStation(site, listen=listen, port=port, record=record, users=users)
+        station = BaseStation(site, listen=listen, port=port, record=record, users=users,
+                              starts=starts, merge_every_s=10.0 if starts else None)  # fmt: skip
     except (ValueError, OSError) as exc:
         print(f"robotd: base: {exc}", file=sys.stderr)
         return 2

@@ -61,6 +61,17 @@ def _version() -> str:
         return "unknown"
 
 
+def _start(text: str) -> tuple[str, tuple[float, float, float]]:
+    robot, _, pose = text.partition("=")
+    try:
+        x, y, yaw = (float(v) for v in pose.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y,YAW_DEG, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, yaw)) or not robot:
+        raise argparse.ArgumentTypeError(f"expected a robot and finite numbers, got {text!r}")
+    return robot, (x, y, math.radians(yaw))
+
+
 def _scenario_name(text: str) -> str:
     from robot.sim.scenarios import scenario
 
@@ -164,6 +175,9 @@ def _parser() -> argparse.ArgumentParser:
     base.add_argument("--record", metavar="FILE.mcap", help="record the whole site into one MCAP")
     base.add_argument("--users", metavar="FILE",
                       help="robot:password lines (chmod 600): robots log in, each on its own keys")  # fmt: skip
+    base.add_argument("--start", action="append", metavar="ROBOT=X,Y,YAW_DEG", type=_start,
+                      help="a robot's start in the site frame (metres, degrees); the site map "
+                      "merges the robots given one, every 10 s (repeatable)")  # fmt: skip
 
     mapper = commands.add_parser(
         "map",
@@ -319,7 +333,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         listen = tuple(args.listen or ["tcp/127.0.0.1:7447"])
         record = Path(args.record) if args.record else None
         users = Path(args.users) if args.users else None
-        return serve(args.site, listen=listen, port=args.port, record=record, users_file=users)
+        starts = dict(args.start or [])
+        return serve(args.site, listen=listen, port=args.port, record=record, users_file=users,
+                     starts=starts)  # fmt: skip
     if args.command == "recover":
         return _recover(args)
     if args.command == "config":

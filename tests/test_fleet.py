@@ -375,3 +375,16 @@ def test_a_simulated_fleet_of_three_maps_the_hall_into_one_site_map(tmp_path: Pa
         topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
     assert {"/site/map", "/site/placements", "/r1/map", "/r3/pose"} <= topics, topics
     assert (tmp_path / "site_map.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("bad", ["r1=nan,0,0", "oops", "=1,2,3", "r1=1,2"])
+def test_a_bad_start_pose_for_the_base_station_is_one_line_and_exit_2(
+    bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from robot.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["base", "--start", bad])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --start" in err and bad in err, err
