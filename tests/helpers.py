@@ -209,3 +209,31 @@ def node_check(script: str, *args: str, timeout_s: float = 60.0) -> dict[str, An
     assert done.returncode == 0, done.stderr[-3000:]
     result: dict[str, Any] = json.loads(done.stdout)
     return result
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def wait_for(condition: Any, timeout_s: float = 20.0) -> bool:
+    """Poll ``condition`` every 50 ms until it holds or ``timeout_s`` passes; its value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return bool(condition())
+
+
+def fleet_robot(endpoint: str, name: str = "r1") -> tuple[Any, Any]:
+    """A robot's live stream (its own port) with its fleet link to ``endpoint``, site test."""
+    from services.fleet import FleetLink, FleetSettings
+    from services.stream import LiveStream
+
+    stream = LiveStream(port=0)
+    link = FleetLink(FleetSettings(site="test", robot=name, connect=(endpoint,)))
+    stream.tap = link.offer
+    return stream, link

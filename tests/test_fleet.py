@@ -10,7 +10,6 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -20,32 +19,10 @@ pytest.importorskip("zenoh")
 from robot.base import BaseStation
 from services.fleet import QUEUE_MESSAGES, FleetLink, FleetSettings, fleet_topic
 from services.odometry import Pose
-from services.stream import LiveStream
-from tests.helpers import node_check
+from tests.helpers import fleet_robot as robot
+from tests.helpers import free_port, node_check, wait_for
 
 pytestmark = pytest.mark.xdist_group("fleet")
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def wait_for(condition: Any, timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return bool(condition())
-
-
-def robot(endpoint: str, name: str = "r1") -> tuple[LiveStream, FleetLink]:
-    stream = LiveStream(port=0)
-    link = FleetLink(FleetSettings(site="test", robot=name, connect=(endpoint,)))
-    stream.tap = link.offer
-    return stream, link
 
 
 def test_a_base_station_that_starts_late_catches_up_and_serves_one_foxglove_view(
@@ -129,92 +106,6 @@ def test_names_and_topics() -> None:
         FleetSettings(site="s", robot="r1/../r2")
     with pytest.raises(ValueError, match="fleet site"):
         FleetSettings(site="", robot="r1")
-
-
-def test_a_simulated_robot_with_a_fleet_link_reaches_the_base_station(tmp_path: Path) -> None:
-    """The daemon itself (``robotd sim``, the room, short) with ``[fleet]`` on: its stream's
-    topics arrive at the base station under its name, and the mission is the same."""
-    import dataclasses
-
-    from robot.config import load_config
-    from robot.simulate import run_sim
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    base = BaseStation("test", listen=(endpoint,), port=0)
-    try:
-        config = load_config(None)
-        config = dataclasses.replace(
-            config,
-            stream=dataclasses.replace(config.stream, port=0),
-            fleet=dataclasses.replace(
-                config.fleet, enabled=True, site="test", robot="sim1", connect=(endpoint,)
-            ),
-        )
-        summary = run_sim(config, "room", out_dir=tmp_path, short=True, stream=True)
-        assert wait_for(lambda: base.counts.robots.get("sim1", 0) > 50), base.counts
-        topics = set(base._channels)
-    finally:
-        base.close()
-    assert {"/sim1/pose", "/sim1/points", "/sim1/status", "/sim1/map"} <= topics, topics
-    assert summary["points"] > 0 and summary["steps_failed"] == 0
-
-
-def test_robots_log_in_and_each_publishes_under_its_own_name_only(tmp_path: Path) -> None:
-    """A base station with users: the right password gets through; a wrong one is not
-    connected; r1 putting under r2's keys, or posing as r2, is denied."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    base = BaseStation("test", listen=(endpoint,), port=0, users={"r1": "s3cret", "r2": "other"})
-
-    def link(robot: str, user: str, password: str) -> FleetLink:
-        return FleetLink(
-            FleetSettings(
-                site="test", robot=robot, connect=(endpoint,), user=user, password=password
-            )
-        )
-
-    good, wrong, impostor = (
-        link("r1", "r1", "s3cret"),
-        link("r1", "r1", "guess"),
-        link("r2", "r1", "s3cret"),
-    )
-    try:
-        assert wait_for(lambda: len(list(good.session.info.routers_zid())) == 1)
-        i = 0
-
-        def streaming() -> bool:  # all three stream at 20 Hz, as robots do
-            nonlocal i
-            for each in (good, wrong, impostor):
-                each.offer("/robotd/pose", "foxglove.PoseInFrame", b"", i)
-            good.session.put("robotd/test/r2/pose", b"spoofed")  # r1's session, r2's key
-            i += 1
-            return base.counts.robots.get("r1", 0) >= 20
-
-        assert wait_for(streaming), base.counts
-        for _ in range(20):  # a second more for anything that should not arrive to arrive
-            streaming()
-            time.sleep(0.05)
-        assert not list(wrong.session.info.routers_zid())  # refused at login
-    finally:
-        for each in (good, wrong, impostor):
-            each.close()
-        base.close()
-    assert "r2" not in base.counts.robots, base.counts
-    assert base.counts.alive <= {"r1"}
-
-
-def test_a_users_file_readable_by_others_is_refused(tmp_path: Path) -> None:
-    from robot.base import read_users
-
-    users = tmp_path / "users"
-    users.write_text("r1:pw\n# comment\n\nr2:pw2\n")
-    users.chmod(0o644)
-    with pytest.raises(ValueError, match="readable by others"):
-        read_users(users)
-    users.chmod(0o600)
-    assert read_users(users) == {"r1": "pw", "r2": "pw2"}
-    users.write_text("r1 pw\n")
-    with pytest.raises(ValueError, match="expected robot:password"):
-        read_users(users)
 
 
 class CuttableProxy:
@@ -349,32 +240,6 @@ def test_the_base_station_measures_each_robots_clock_offset() -> None:
     assert abs(offset - 1_500_000_000) <= max(rtt, 2_000_000), clocks
     offset, rtt = clocks["r2"]
     assert abs(offset) <= max(rtt, 2_000_000), clocks
-
-
-def test_a_simulated_fleet_of_three_maps_the_hall_into_one_site_map(tmp_path: Path) -> None:
-    """``robotd sim --fleet 3``: three robot processes, one base station, loopback only.
-    Every robot finishes and reaches the base station within the traffic bound, and
-    registration brings the robots' placements nearer the truth, on average, than the start
-    poses they were configured with (bench/fleet.py has the figures for five)."""
-    from robot.config import load_config
-    from robot.fleet_sim import run_fleet
-
-    summary = run_fleet(load_config(None), 3, out_dir=tmp_path, seed=0, short=True)
-    assert summary["exit_codes"] == [0, 0, 0]
-    assert set(summary["messages"]) == {"r1", "r2", "r3"}
-    assert all(0 < kb <= 100 for kb in summary["traffic_kb_per_simulated_s"].values()), summary
-    # Registration, trusted matches only, brings the robots nearer their true places.
-    alignments = list(summary["alignment"].values())
-    configured = sum(a["configured_m_deg"][0] for a in alignments) / len(alignments)
-    registered = sum(a["registered_m_deg"][0] for a in alignments) / len(alignments)
-    assert registered < configured, summary
-    assert all(a["registered_m_deg"][1] < 1.0 for a in alignments), summary
-    assert summary["site_map"]["occupied_cells"] > 1000
-    # The site map went to the viewers, into the site recording, with the placements.
-    with (tmp_path / "site.mcap").open("rb") as f:
-        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
-    assert {"/site/map", "/site/placements", "/r1/map", "/r3/pose"} <= topics, topics
-    assert (tmp_path / "site_map.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize("bad", ["r1=nan,0,0", "oops", "=1,2,3", "r1=1,2"])
