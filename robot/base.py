@@ -27,19 +27,16 @@ import sys
 import tempfile
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import foxglove
 import foxglove.messages
-import numpy as np
 from foxglove.channels import GridChannel
-from foxglove.messages import Grid, PackedElementField, PackedElementFieldNumericType, Vector2
 
 from services.fleet import NAME, session_config
-from services.foxglove_messages import planar_pose, timestamp
+from services.foxglove_messages import occupancy_grid
 from services.mapping.mapper import Pose
 from services.mapping.merge import RobotMap, decode_grid, merge, place
 from services.schemas import STATUS_SCHEMA
@@ -86,8 +83,6 @@ class BaseStation:
         self._channels: dict[str, Any] = {}
         #: Each robot's newest map (foxglove.Grid bytes).
         self.maps: dict[str, bytes] = {}
-        #: Receipt less the robot's stamp, ns (the newest 10,000): latency plus clock offset.
-        self.latency: deque[int] = deque(maxlen=10_000)
         self.context = foxglove.Context()
         self.server = foxglove.start_server(
             name=f"robotd base {site}", host="127.0.0.1", port=port, context=self.context
@@ -140,10 +135,8 @@ class BaseStation:
             log.warning("base: unknown schema topic=/%s/%s schema=%s error=%s", robot, topic,
                         schema, exc)  # fmt: skip
             return
-        channel.log(sample.payload.to_bytes(), log_time=stamp_ns)
-        if stamp_ns is not None:  # the robot's reading to the viewers: the robot's clock
-            self.latency.append(time.time_ns() - stamp_ns)
         payload = sample.payload.to_bytes()
+        channel.log(payload, log_time=stamp_ns)
         with self._lock:
             self.counts.messages += 1
             self.counts.robots[robot] = self.counts.robots.get(robot, 0) + 1
@@ -229,13 +222,7 @@ class BaseStation:
         if site is None:
             return None
         now = time.time_ns()
-        cols = site.cells.shape[1]
-        grid = Grid(timestamp=timestamp(now), frame_id="site", pose=planar_pose(*site.origin),
-                    column_count=cols, cell_size=Vector2(x=site.resolution, y=site.resolution),
-                    row_stride=cols, cell_stride=1,
-                    fields=[PackedElementField(name="occupancy", offset=0,
-                                               type=PackedElementFieldNumericType.Uint8)],
-                    data=np.ascontiguousarray(site.cells).tobytes())  # fmt: skip
+        grid = occupancy_grid(site.cells, site.origin[:2], site.resolution, now, frame_id="site")
         placements = {r: list(p) for r, p in self.placements.items()}
         self.site_channel.log(grid, log_time=now)
         self.placement_channel.log(placements, log_time=now)

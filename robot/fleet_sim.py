@@ -32,8 +32,10 @@ from robot.config import Config
 from robot.sim.scenarios import scenario
 from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
+from services.mapping.files import FREE, OCCUPIED, UNKNOWN
 from services.mapping.mapper import Pose, relative
-from services.mapping.merge import RobotMap, occupied_points
+from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, occupied_points
+from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 
 SITE = "sim"
 
@@ -161,10 +163,10 @@ def _summarise(
 
 def _picture(site: RobotMap) -> bytes:
     """The site map as a PNG: walls black, free white, unknown grey, north up."""
-    cells = site.cells
-    image = np.full(cells.shape, 205, dtype=np.uint8)
-    image[(cells != 255) & (cells >= 65)] = 0
-    image[(cells != 255) & (cells <= 25)] = 254
+    cells, seen = site.cells, site.cells != UNKNOWN_PERCENT
+    image = np.full(cells.shape, UNKNOWN, dtype=np.uint8)
+    image[seen & (cells >= OCCUPIED_PERCENT)] = OCCUPIED
+    image[seen & (cells <= 25)] = FREE
     ok, png = cv2.imencode(".png", image[::-1])
     if not ok:  # pragma: no cover
         raise ValueError("the site map could not be encoded")

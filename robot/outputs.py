@@ -15,7 +15,7 @@ from robot.mission import Mission
 from services.export import write_session
 from services.geo import GeoAnchor
 from services.gps_service import GpsService
-from services.mapping.corrections import corrected_path, corrected_points, corrected_stations
+from services.mapping.corrections import corrected_session
 from services.mapping.files import write_map
 from services.mapping.grid import OccupancyGrid
 from services.mapping.live import LiveMapping
@@ -75,14 +75,12 @@ class SessionOutputs:
         """A snapshot of what the outputs are made of; the job it returns writes them from
         any thread."""
         corrections = await self.maps.station_corrections()
-        done = self.mission.done.poses
         # With the stations' pose graph, the cloud and path as it optimised them.
-        points = corrected_points(self.points.points, corrections)
-        path = self.path = corrected_path(
-            self.pose.history.path(), [t for *_, t in done], corrections
+        points, path, stations = corrected_session(
+            self.points.points, self.pose.history.path(), self.mission.done.poses, corrections
         )
+        self.path = path
         anchor = self.gps.anchor
-        stations = [(x, y) for x, y, _ in corrected_stations(done, corrections)]
         grid, trajectory = await self.maps.snapshot()
         out_dir = self.out_dir
         offset_s = self.time.offset_ns / 1e9

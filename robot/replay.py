@@ -30,7 +30,7 @@ from robot.config import Config, ConfigError, load_config
 from robot.outputs import write_files
 from robot.wiring import head_geometry, range_filter
 from services.geo import GeoAnchor
-from services.mapping.corrections import corrected_path, corrected_points, corrected_stations
+from services.mapping.corrections import corrected_session
 from services.mapping.mapper import Scan
 from services.mapping.onboard import RobotScanMapper, StationMapper, trajectory_rows
 from services.messages import FailureKind, StepFailure, SweepPoint
@@ -147,16 +147,18 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         station_points = sorted((p for p in points if p.station == number), key=lambda p: p.step)
         station_map.add_station(station_points, (x, y, yaw), stamp_ns / 1e9)
     mapper = urg_map.mapper or station_map.mapper
-    corrections = station_map.corrections()
-    times_s = [stamp_ns / 1e9 for *_, stamp_ns in station_poses]
-    done = [(x, y, yaw, t) for (x, y, yaw, _), t in zip(station_poses, times_s, strict=True)]
+    done = [(x, y, yaw, stamp_ns / 1e9) for x, y, yaw, stamp_ns in station_poses]
+    # With the stations' pose graph, the cloud and path as it optimised them, as the daemon.
+    cloud, path_rows, stations_xy = corrected_session(
+        points, history.path(), done, station_map.corrections()
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     written = write_files(
         out_dir,
-        corrected_points(points, corrections),
-        corrected_path(history.path(), times_s, corrections),
+        cloud,
+        path_rows,
         anchor,
-        [(x, y) for x, y, _ in corrected_stations(done, corrections)],
+        stations_xy,
         mapper.grid if mapper is not None else None,
         trajectory_rows(mapper) if mapper is not None else [],
         offset_s,

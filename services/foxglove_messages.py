@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from foxglove.messages import (
+    Grid,
     PackedElementField,
     PackedElementFieldNumericType,
     PointCloud,
     Pose,
     Quaternion,
     Timestamp,
+    Vector2,
     Vector3,
 )
 
@@ -58,4 +61,30 @@ def packed_cloud(data: bytes, stamp_ns: int) -> PointCloud:
         point_stride=CLOUD_POINT.size,
         fields=fields,
         data=data,
+    )
+
+
+def occupancy_grid(
+    cells: np.ndarray,
+    origin: tuple[float, float],
+    resolution_m: float,
+    stamp_ns: int,
+    frame_id: str = "world",
+) -> Grid:
+    """A foxglove.Grid of occupancy percent (uint8 0-100, 255 unknown; row 0 south), its
+    cell (0, 0) corner at ``origin`` (metres, in ``frame_id``)."""
+    data = np.ascontiguousarray(cells, dtype=np.uint8)
+    cols = data.shape[1]
+    return Grid(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        pose=planar_pose(origin[0], origin[1], 0.0),
+        column_count=cols,
+        cell_size=Vector2(x=resolution_m, y=resolution_m),
+        row_stride=cols,
+        cell_stride=1,
+        fields=[
+            PackedElementField(name="occupancy", offset=0, type=PackedElementFieldNumericType.Uint8)
+        ],
+        data=data.tobytes(),
     )

@@ -61,22 +61,18 @@ from foxglove.messages import (
     CompressedImage,
     FrameTransform,
     FrameTransforms,
-    Grid,
     LocationFix,
     Log,
     LogLevel,
-    PackedElementField,
-    PackedElementFieldNumericType,
     Pose,
     PoseInFrame,
     PosesInFrame,
-    Vector2,
     Vector3,
 )
 from foxglove.websocket import Client, ServerListener
 
 from drivers.gps import GpsFix
-from services.foxglove_messages import packed_cloud
+from services.foxglove_messages import occupancy_grid, packed_cloud
 from services.foxglove_messages import planar_pose as _planar_pose
 from services.foxglove_messages import timestamp as _stamp
 from services.foxglove_messages import yaw_rotation as _yaw_quaternion
@@ -182,10 +178,9 @@ class LiveStream:
         """``message`` on ``channel`` to the viewers, and to the tap if there is one."""
         channel.log(message, log_time=log_time)
         if self.tap is not None:
-            if isinstance(message, dict):  # the status, a JSON channel
-                self.tap(channel.topic(), "robotd.Status", json.dumps(message).encode(), log_time)
-            else:
-                self.tap(channel.topic(), message.get_schema().name, message.encode(), log_time)
+            # The status is a JSON channel's dict; every other message is a foxglove one.
+            data = json.dumps(message).encode() if isinstance(message, dict) else message.encode()
+            self.tap(channel.topic(), channel.schema_name(), data, log_time)
 
     def publish_points(self, data: bytes, stamp_ns: int) -> None:
         """New points (packed as :data:`services.points.CLOUD_POINT`), stamped with the
@@ -233,29 +228,10 @@ class LiveStream:
     ) -> None:
         """The occupancy map as foxglove.Grid (uint8 0-100, 255 unknown; row 0 south) and the
         scan-matched pose on ``/robotd/map_pose``."""
-        cells = np.ascontiguousarray(occupancy, dtype=np.uint8)
-        cols = cells.shape[1]
         stamp_ns = self.time.epoch_ns(stamp_ns)
         stamp = _stamp(stamp_ns)
-        self._send(
-            self.map,
-            Grid(
-                timestamp=stamp,
-                frame_id="world",
-                pose=_planar_pose(origin[0], origin[1], 0.0),
-                column_count=cols,
-                cell_size=Vector2(x=resolution_m, y=resolution_m),
-                row_stride=cols,
-                cell_stride=1,
-                fields=[
-                    PackedElementField(
-                        name="occupancy", offset=0, type=PackedElementFieldNumericType.Uint8
-                    )
-                ],
-                data=cells.tobytes(),
-            ),
-            log_time=stamp_ns,
-        )
+        grid = occupancy_grid(occupancy, origin, resolution_m, stamp_ns)
+        self._send(self.map, grid, log_time=stamp_ns)
         self._send(
             self.map_pose,
             PoseInFrame(timestamp=stamp, frame_id="world", pose=_planar_pose(*pose)),

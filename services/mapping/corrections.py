@@ -83,3 +83,21 @@ def corrected_stations(
         compose(corrections.get(i + 1, identity), (x, y, yaw))
         for i, (x, y, yaw, _) in enumerate(done)
     ]
+
+
+def corrected_session(
+    points: Sequence[SweepPoint],
+    path: Sequence[tuple[float, float, float, float]],
+    done: Sequence[tuple[float, float, float, float]],
+    corrections: dict[int, Pose],
+) -> tuple[list[SweepPoint], list[tuple[float, float, float, float]], list[tuple[float, float]]]:
+    """What a session's files are written from (the daemon's and replay's alike): the
+    points, the path and the stations' (x, y), moved by the stations' corrections; ``done``
+    is the stations' (x, y, yaw, t s) in order."""
+    stations = [(x, y) for x, y, _ in corrected_stations(done, corrections)]
+    times_s = [t for *_, t in done]
+    return (
+        corrected_points(points, corrections),
+        corrected_path(path, times_s, corrections),
+        stations,
+    )

@@ -55,10 +55,6 @@ class FrozenField:
         origin = (grid.origin[0] + c0 * grid.resolution, grid.origin[1] + r0 * grid.resolution)
         return cls(grid.levels, pyramid, grid.resolution, origin)
 
-    @property
-    def nbytes(self) -> int:
-        return sum(int(p.nbytes) for p in self.pyramid)
-
 
 @dataclass
 class Submap:

@@ -19,11 +19,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services.mapping.files import OCCUPIED_THRESH
 from services.mapping.mapper import Pose, compose
 from services.mapping.matcher import MatchSettings, ScanMatcher
 
 Array = np.ndarray[Any, Any]
 UNKNOWN = 255
+#: A cell this occupied (percent) or more is a wall: map_server's threshold, as map.pgm's.
+OCCUPIED_PERCENT = round(OCCUPIED_THRESH * 100)
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ def _log_odds(cells: Array) -> Array:
     return odds
 
 
-def occupied_points(robot: RobotMap, threshold: int = 65) -> Array:
+def occupied_points(robot: RobotMap, threshold: int = OCCUPIED_PERCENT) -> Array:
     """Centres of the cells at or above ``threshold`` percent, in the robot's frame."""
     rows, cols = np.nonzero((robot.cells >= threshold) & (robot.cells != UNKNOWN))
     u, v = (cols + 0.5) * robot.resolution, (rows + 0.5) * robot.resolution
@@ -120,7 +123,7 @@ class LikelihoodField:
 
     @classmethod
     def of(cls, robot: RobotMap, sigma_m: float = 0.1, levels: int = 3) -> LikelihoodField:
-        occupied = (robot.cells >= 65) & (robot.cells != UNKNOWN)
+        occupied = (robot.cells >= OCCUPIED_PERCENT) & (robot.cells != UNKNOWN)
         step = 1 << (levels - 1)
         rows, cols = occupied.shape
         padded = np.zeros((-(-rows // step) * step, -(-cols // step) * step), dtype=np.uint8)
@@ -150,7 +153,7 @@ def register(
     The robot's frame is the compass's: its heading is held to the guess's within about
     ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander."""
     pts = occupied_points(robot)
-    if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= 65):
+    if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= OCCUPIED_PERCENT):
         return guess, 0.0
     field = LikelihoodField.of(others)
     # A heading off by sigma costs as much as a misfit of 0.1 under every cell.
