@@ -122,7 +122,8 @@ def build_robot(
 
     With ``hardware = "emulated"`` the parts are ``emulator``'s (required then: the layer
     above builds it, see :func:`robot.sim.robot.emulated_robot`). ``inline``: the simulator
-    calls drivers on the event loop, so the GPS port is opened non-blocking.
+    calls drivers on the event loop, so the GPS port is opened non-blocking and the URG's
+    reply is waited for on the system clock (see :func:`_open_urg`).
     """
     robot = Robot(config, timing=timing)
     pin_factory: Any = None
@@ -156,7 +157,7 @@ def build_robot(
             lambda: _open_gps(robot, gps_port, 0.0 if inline else config.gps.read_timeout_s),
         )
     if config.urg.enabled:
-        _attempt(robot, "urg", lambda: _open_urg(robot, urg_port))
+        _attempt(robot, "urg", lambda: _open_urg(robot, urg_port, SYSTEM if inline else timing))
     if config.camera.enabled:
         cam = Camera(
             camera_opener, shape=(config.camera.height, config.camera.width), timing=timing
@@ -330,14 +331,18 @@ def _build_gpio_parts(robot: Robot, config: Config, pin_factory: Any) -> None:
         robot._closers.append(robot.drive.stop)
 
 
-def _open_urg(robot: Robot, port: str) -> None:
+def _open_urg(robot: Robot, port: str, timing: Timing) -> None:
+    """``timing``: the clock the driver waits for a reply on. In the simulator it is the
+    system's: on the virtual clock every empty poll of the emulator's pty would advance
+    simulated time by a millisecond, so a scan would land later, and the robot be elsewhere,
+    the busier the machine (a fleet of five on two cores mapped worse than one alone)."""
     import serial
 
     from drivers.urg import Urg04lx
 
     config = robot.config.urg
     handle = serial.Serial(port, config.baud, timeout=0.01, exclusive=True)
-    urg = Urg04lx(handle, timeout_s=config.read_timeout_s, timing=robot.timing)
+    urg = Urg04lx(handle, timeout_s=config.read_timeout_s, timing=timing)
     try:
         urg.open()
     except BaseException:

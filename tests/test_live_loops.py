@@ -86,10 +86,13 @@ def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishi
 
             slam._close_loops = hold
 
+        hooked: list[bool] = []
+
         async def drive() -> None:
-            for i, (scan, pose) in enumerate(scans):
+            for scan, pose in scans:
                 await maps.map_urg_scan(scan, pose, int(scan.time_s * 1e9))
-                if i == 0:  # the graph exists now
+                if maps.urg.mapper is not None and not hooked:  # the graph exists now
+                    hooked.append(True)
                     hold_first_search()
 
         async def watch() -> None:
@@ -113,8 +116,12 @@ def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishi
     assert len(ticks_while_held) == 50 and all(ticks_while_held)
     slam: Any = maps.urg.mapper
     assert slam.stats.loops_accepted >= 1, (slam.stats.loops_accepted, slam.stats.loops_rejected)
-    # The map and its path went out with the closure, the path the graph's (every scan).
-    assert ("path", len(scans)) in sink.sent
+    # The map and its path went out with the closure, the path the graph's (every scan):
+    # once a second the path has 1, 11, 21, ... poses (the map starts at the second scan),
+    # at once after a closure whatever it has then (and the cadence restarts from there).
+    paths = [n for what, n in sink.sent if what == "path"]
+    assert paths == sorted(paths) and paths[-1] <= len(scans) - 1, paths
+    assert any(n % 10 != 1 for n in paths), paths
     x, y, yaw = slam.pose
     end = scans[-1][1]
     assert math.hypot(x - end[0], y - end[1]) < 0.05

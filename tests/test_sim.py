@@ -106,8 +106,8 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     tmp_path: Path,
 ) -> None:
     """Round two pillars of the hall (35 m) with a URG and back to the first station. The
-    scan matcher alone ends 22.6 cm from the truth; the pose graph closes the loop (3
-    closures, 2 map rebuilds) and ends 3.8 cm from it (seed 0)."""
+    pose graph closes the loop, rebuilds the map, and ends within 8 cm of the truth (2.0 cm
+    and 0.51 degrees, seed 0; docs/mapping.md)."""
     pytest.importorskip("gtsam")
     summary = short_run(tmp_path, "hall-loop")
     stations = summary["stations"]
@@ -119,6 +119,31 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     assert urg["mapper"] == "pose graph" and urg["loop_closures_accepted"] >= 1, urg
     assert urg["map_rebuilds"] >= 1
     assert urg["final_pose_error_m"] < 0.08 and urg["final_yaw_error_deg"] < 1.5, urg
+
+
+def test_a_busy_machine_maps_the_same_as_an_idle_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Simulated time does not depend on how fast the machine is: with every URG scan
+    20 ms late in real time (a fleet of five on two cores), the URG's map is the same."""
+    import time
+
+    base = load_config(None)
+    config = dataclasses.replace(base, urg=dataclasses.replace(base.urg, enabled=True))
+
+    def urg_map(out: Path) -> dict[str, Any]:
+        summary = run_sim(config, "room", out_dir=out, short=True, stream=False)
+        return {k: v for k, v in summary["occupancy_map"].items() if k != "ms_per_scan_median"}
+
+    idle = urg_map(tmp_path / "idle")
+    scan = SimRobot._urg_scan
+
+    def late_scan(self: SimRobot) -> Any:
+        time.sleep(0.02)
+        return scan(self)
+
+    monkeypatch.setattr(SimRobot, "_urg_scan", late_scan)
+    assert urg_map(tmp_path / "busy") == idle
 
 
 def test_simulated_sensors_run_the_real_drivers(tmp_path: Path) -> None:

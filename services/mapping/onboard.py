@@ -30,6 +30,17 @@ ROBOT_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=400.0, prior_weight_
 #: odometry is computed (services/odometry.py) and the compass holds its heading, so the
 #: matcher takes it as it is (a constant-velocity guess cannot beat it).
 ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
+#: The URG-04LX's scans hold the heading far better than the odometry does scan to scan:
+#: one tick of a 20-slot encoder turns the odometry's heading by 3.9 degrees until the
+#: other wheel ticks too (p95 3.5 degrees off in the simulated hall). With ROBOT_MATCH's
+#: pull (6,400 per rad^2) a match kept that error and smeared every wall: 44-52 % of a
+#: hall strip's wall cells within 6 cm of the true walls, 51 % in the room. So the pull
+#: toward the compass's heading is weak (100 per rad^2, a sigma of 5.7 degrees): 75 % in
+#: the hall strip, 68 % in the room. None at all (92 % in the strip) lets the map's frame
+#: settle a degree or more off the compass's at the first turn, and nothing brings it
+#: back. The pull toward the guessed position is strong (a sigma of 1.8 cm per scan):
+#: along a corridor wall the scan cannot place the robot, the wheels can.
+URG_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=100.0)
 
 
 def graph_available() -> bool:
@@ -164,17 +175,26 @@ class RobotScanMapper:
 
     def add(self, scan: Scan, pose: Pose) -> Pose:
         """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
+        if self.mapper is None and (
+            self.last_pose is None
+            or abs(relative(self.last_pose, pose)[2]) > math.radians(self.max_turn_deg)
+        ):
+            # The map starts only once the robot holds its heading: the first scan fixes
+            # the map's frame, and one taken while turning (the pose lagging the body by up
+            # to 16 degrees at the simulated mission's 50 deg/s) would tilt every wall after.
+            self.last_pose = pose
+            return pose
         if self.mapper is None or self.last_pose is None:
             if self.loops:
                 from services.mapping.slam import SlamMapper
 
                 self.mapper = SlamMapper(
-                    match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    match=URG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS, defer_loops=True,
                 )  # fmt: skip
             else:
                 self.mapper = Mapper(
-                    match=ROBOT_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    match=URG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS,
                 )  # fmt: skip
             odometry = None
@@ -182,4 +202,9 @@ class RobotScanMapper:
             odometry = relative(self.last_pose, pose)
         self.last_pose = pose
         turning = odometry is not None and abs(odometry[2]) > math.radians(self.max_turn_deg)
+        if odometry is not None:
+            # The guess's heading is the compass's, not the last match's plus the wheels'
+            # turn: the scan then refines it from where the compass holds it, and a match
+            # that went wrong is not carried on.
+            odometry = (*odometry[:2], math.remainder(pose[2] - self.mapper.pose[2], math.tau))
         return self.mapper.add(scan, odometry, insert=not turning)
