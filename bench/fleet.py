@@ -2,23 +2,35 @@
 robot's placement against the truth (configured start vs registered), traffic per robot per
 second of its mission, and the run's wall time. Prints a table and a JSON line.
 
-    python bench/fleet.py            # five robots, the short pattern (about 45 s)
+With ``--latency S`` the robots run in real time (``robotd sim --realtime``: their messages
+carry the time of the reading) and a viewer built on Foxglove's own client library
+(tests/node/ws_view.mjs, ``@foxglove/ws-protocol``; ``make test`` installs it) watches the
+base station's WebSocket for S seconds: the latency from each robot's reading to the viewer.
+
+    python bench/fleet.py            # five robots, the short pattern (about 60 s)
     python bench/fleet.py --robots 3 --full
+    python bench/fleet.py --latency 60   # real time: about 4 minutes
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from robot.base import BaseStation  # noqa: E402
 from robot.config import load_config  # noqa: E402
 from robot.fleet_sim import run_fleet  # noqa: E402
+
+NODE_DIR = ROOT / "tests" / "node"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,10 +38,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--full", action="store_true", help="the full sweep pattern")
+    parser.add_argument("--latency", type=float, default=0.0, metavar="S",
+                        help="real-time robots, a viewer on the base station for S seconds")  # fmt: skip
     args = parser.parse_args(argv)
+    viewer: list[subprocess.Popen[str]] = []
+
+    def watch(station: BaseStation) -> None:
+        node = shutil.which("node")
+        if node is None or not (NODE_DIR / "node_modules").is_dir():
+            raise SystemExit("--latency needs node and tests/node/node_modules (make test)")
+        command = [node, "ws_view.mjs", str(station.port), str(args.latency)]
+        viewer.append(subprocess.Popen(command, cwd=NODE_DIR, stdout=subprocess.PIPE, text=True))
+
     with tempfile.TemporaryDirectory() as out:
         s = run_fleet(load_config(None), args.robots, out_dir=Path(out), seed=args.seed,
-                      short=not args.full)  # fmt: skip
+                      short=not args.full, realtime=args.latency > 0,
+                      on_station=watch if args.latency > 0 else None)  # fmt: skip
+    if viewer:
+        seen: dict[str, Any] = json.loads(viewer[0].communicate(timeout=args.latency + 60)[0])
+        s["viewer_latency_ms"] = seen["latency"]
+        s["viewer_topics"] = len(seen["topics"])
     site = s.get("site_map", {})
     print(f"{args.robots} robots, {s['wall_time_s']} s wall; site map: "
           f"{site.get('occupied_cells', 0)} occupied cells, "
@@ -41,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         (cm, cd), (rm, rd) = a["configured_m_deg"], a["registered_m_deg"]
         kb = s["traffic_kb_per_simulated_s"].get(robot)
         print(f"{robot:6} {cm:12.3f} {cd:6.2f} {rm:12.3f} {rd:6.2f} {a['score']:6.2f} {kb:6.1f}")
+    if "viewer_latency_ms" in s:
+        lat = s["viewer_latency_ms"]
+        print(f"viewer latency over {lat['count']} messages on {s['viewer_topics']} topics: "
+              f"median {lat['p50Ms']} ms, p95 {lat['p95Ms']} ms, max {lat['maxMs']} ms")  # fmt: skip
     print(json.dumps(s))
     return 0
 

@@ -80,6 +80,7 @@ class BaseStation:
         self.site = site
         self.counts = BaseCounts()
         self._lock = threading.Lock()
+        self._merge_lock = threading.Lock()
         self._channels: dict[str, Any] = {}
         #: Each robot's newest map (foxglove.Grid bytes).
         self.maps: dict[str, bytes] = {}
@@ -218,6 +219,10 @@ class BaseStation:
     def publish_site_map(self) -> RobotMap | None:
         """Merge now; the site map to the viewers (``/site/map``, ``/site/placements``) and
         to the robots (``robotd/<site>/map``, foxglove.Grid bytes, and ``.../placements``)."""
+        with self._merge_lock:  # the merge thread's and a caller's, one at a time
+            return self._publish_site_map()
+
+    def _publish_site_map(self) -> RobotMap | None:
         site = self.site_map()
         if site is None:
             return None

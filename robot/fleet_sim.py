@@ -21,6 +21,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,17 +55,31 @@ def _robot_config(endpoint: str, robot: str) -> str:
 
 
 def run_fleet(
-    base_config: Config, n: int, *, out_dir: Path | None, seed: int, short: bool
+    base_config: Config,
+    n: int,
+    *,
+    out_dir: Path | None,
+    seed: int,
+    short: bool,
+    realtime: bool = False,
+    on_station: Callable[[BaseStation], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the fleet to completion; the summary (also ``summary.json`` in ``out_dir``)."""
+    """Run the fleet to completion; the summary (also ``summary.json`` in ``out_dir``).
+
+    ``realtime``: the robots run on the system clock (``robotd sim --realtime``), so their
+    messages carry the time of the reading and a viewer can measure its latency;
+    ``on_station``: called with the base station once it listens, before the robots start."""
     del base_config  # each robot reads its own configuration file
     out = out_dir or default_out_dir(f"fleet{n}")
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     robots = [f"r{k + 1}" for k in range(n)]
     truth, configured = _starts(robots, n, seed)
+    # Merging every 10 s while the robots drive, as ``robotd base --start`` does.
     station = BaseStation(SITE, listen=(endpoint,), port=0, record=out / "site.mcap",
-                          starts=configured)  # fmt: skip
+                          starts=configured, merge_every_s=10.0)  # fmt: skip
+    if on_station is not None:
+        on_station(station)
     started = time.monotonic()
     processes = []
     try:
@@ -76,6 +91,8 @@ def run_fleet(
                        "--seed", str(seed + k), "--out", str(out / robot)]  # fmt: skip
             if short:
                 command.append("--short")
+            if realtime:
+                command.append("--realtime")
             log = (out / f"{robot}.log").open("w")
             processes.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
         codes = [p.wait(timeout=1800) for p in processes]

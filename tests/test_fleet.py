@@ -65,6 +65,11 @@ def test_a_base_station_that_starts_late_catches_up_and_serves_one_foxglove_view
     topics = seen["topics"]
     assert topics["/r1/pose"]["schema"] == "foxglove.PoseInFrame", topics
     assert topics["/r1/pose"]["count"] > 0
+    # The base station re-serves each message at the robot's reading time on the Unix
+    # epoch (its log time), which the viewer's latency (bench/fleet.py --latency) is
+    # measured from: here the stream's epoch for the pose's reading, after 2020.
+    assert int(topics["/r1/pose"]["logTimeNs"]) > 1_577_836_800 * 10**9, topics
+    assert seen["latency"]["count"] == sum(t["count"] for t in topics.values()), seen
     assert not seen.get("errors"), seen
     assert "/r1/tf" in topics
     recorded = node_check("mcap_indexed.mjs", str(tmp_path / "site.mcap"))

@@ -144,8 +144,12 @@ def test_a_simulated_fleet_maps_the_hall_into_one_site_map(tmp_path: Path, robot
     assert summary["site_map"]["occupied_cells"] > 1000
     # The site map went to the viewers, into the site recording, with the placements.
     with (tmp_path / "site.mcap").open("rb") as f:
-        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
+        seen = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    topics = set(seen)
     assert {"/site/map", "/site/placements", "/r1/map", "/r3/pose"} <= topics, topics
+    # Merged while the robots drove (every 10 s of a run of about a minute), not only once
+    # they were done: that would be one site map.
+    assert seen.count("/site/map") >= 3, seen.count("/site/map")
     assert (tmp_path / "site_map.png").stat().st_size > 0
 
 

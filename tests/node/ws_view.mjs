@@ -4,7 +4,9 @@
 // advertised (protobuf FileDescriptorSet through protobufjs, or JSON), and after the given
 // seconds prints JSON: per topic the count, the schema, the first decoded message's
 // timestamp, and the message's log time, with the system clock at receipt; for point
-// clouds the most points in one message.
+// clouds the most points in one message. `latency`: over every message, the system clock at
+// receipt less the message's log time (the robot's reading, on the same machine's clock),
+// in milliseconds: count, median, 95th percentile and largest.
 import wsProtocol from "@foxglove/ws-protocol";
 import protobuf from "protobufjs";
 import descriptor from "protobufjs/ext/descriptor/index.js";
@@ -18,6 +20,7 @@ const client = new FoxgloveClient({ ws });
 const decoders = new Map();
 const topics = {};
 const errors = [];
+const latenciesMs = [];
 
 function decoderFor(channel) {
   if (channel.encoding === "json") {
@@ -51,6 +54,7 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
   try {
     const message = entry.decode(new Uint8Array(data.buffer, data.byteOffset, data.byteLength));
     topic.count += 1;
+    latenciesMs.push(Date.now() - Number(timestamp / 1000000n));
     if (message.point_stride) {
       const points = Buffer.from(message.data, "base64").length / message.point_stride;
       topic.maxPoints = Math.max(topic.maxPoints ?? 0, points);
@@ -71,8 +75,14 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
   }
 });
 client.on("error", (error) => errors.push(`client: ${error.message ?? error}`));
+function latency() {
+  const sorted = [...latenciesMs].sort((a, b) => a - b);
+  const at = (q) => sorted[Math.min(sorted.length - 1, Math.floor(q * sorted.length))] ?? null;
+  return { count: sorted.length, p50Ms: at(0.5), p95Ms: at(0.95), maxMs: sorted.at(-1) ?? null };
+}
+
 setTimeout(() => {
-  console.log(JSON.stringify({ topics, errors }));
+  console.log(JSON.stringify({ topics, errors, latency: latency() }));
   client.close();
   process.exit(0);
 }, seconds * 1000);
