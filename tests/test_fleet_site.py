@@ -108,21 +108,7 @@ def test_a_users_file_readable_by_others_is_refused(tmp_path: Path) -> None:
         read_users(users)
 
 
-@pytest.mark.parametrize(
-    "robots",
-    [
-        pytest.param(
-            3,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="a confident false match: r3 registers 35 cm off at a score of 0.86 "
-                "(its strip's URG map repeats along the hall); registration needs "
-                "inter-robot loop closures, not one map match",
-            ),
-        ),
-        5,
-    ],
-)
+@pytest.mark.parametrize("robots", [3, 5])
 def test_a_simulated_fleet_maps_the_hall_into_one_site_map(tmp_path: Path, robots: int) -> None:
     """``robotd sim --fleet N``: N robot processes, one base station, loopback only.
     Every robot finishes and reaches the base station within the traffic bound, and

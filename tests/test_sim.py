@@ -106,8 +106,8 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     tmp_path: Path,
 ) -> None:
     """Round two pillars of the hall (35 m) with a URG and back to the first station. The
-    pose graph closes the loop, rebuilds the map, and ends within 8 cm of the truth (2.0 cm
-    and 0.51 degrees, seed 0; docs/mapping.md)."""
+    pose graph closes the loop, rebuilds the map, and ends within 8 cm of the truth (4.8 cm
+    and 0.16 degrees, seed 0; docs/mapping.md)."""
     pytest.importorskip("gtsam")
     summary = short_run(tmp_path, "hall-loop")
     stations = summary["stations"]

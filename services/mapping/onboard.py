@@ -6,6 +6,7 @@ readings, so both give the same maps.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 from typing import TYPE_CHECKING, Any
@@ -14,7 +15,7 @@ import numpy as np
 
 from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.mapper import Mapper, Pose, Scan, relative
-from services.mapping.matcher import MatchSettings
+from services.mapping.matcher import MatchSettings, ScanMatcher
 from services.mapping.wheels import WheelSettings
 
 if TYPE_CHECKING:
@@ -33,14 +34,18 @@ ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
 #: The URG-04LX's scans hold the heading far better than the odometry does scan to scan:
 #: one tick of a 20-slot encoder turns the odometry's heading by 3.9 degrees until the
 #: other wheel ticks too (p95 3.5 degrees off in the simulated hall). With ROBOT_MATCH's
-#: pull (6,400 per rad^2) a match kept that error and smeared every wall: 44-52 % of a
-#: hall strip's wall cells within 6 cm of the true walls, 51 % in the room. So the pull
-#: toward the compass's heading is weak (100 per rad^2, a sigma of 5.7 degrees): 75 % in
-#: the hall strip, 68 % in the room. None at all (92 % in the strip) lets the map's frame
-#: settle a degree or more off the compass's at the first turn, and nothing brings it
-#: back. The pull toward the guessed position is strong (a sigma of 1.8 cm per scan):
-#: along a corridor wall the scan cannot place the robot, the wheels can.
-URG_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=100.0)
+#: pull toward it (6,400 per rad^2) a match kept that error and smeared every wall: 44-52 %
+#: of a hall strip's wall cells within 6 cm of the true walls, 51 % in the room. So once
+#: the map holds the heading, the match is not pulled toward the compass's at all. Only
+#: while the map is young (its first ``RobotScanMapper.young_scans``) does the compass
+#: hold it (URG_YOUNG_MATCH): a map of a few scans, matched through the first turn, let its
+#: frame settle 1.3 degrees off the compass's, and nothing brought it back. The pull toward
+#: the guessed position is strong (a sigma of 1.8 cm per scan): along a corridor wall the
+#: scan cannot place the robot, the wheels can. Short pattern, seed 0, share of wall cells
+#: within 6 cm before and after: room 51 -> 70 %, hall strips 1 and 5 of 5 44-52 -> 81 % and
+#: 50 -> 79 %, hall-loop 29 -> 61 % (docs/mapping.md).
+URG_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=0.0)
+URG_YOUNG_MATCH = dataclasses.replace(URG_MATCH, prior_weight_theta=6400.0)
 
 
 def graph_available() -> bool:
@@ -144,6 +149,8 @@ class RobotScanMapper:
     #: while the robot turns fast a scan smears (the pose lags the body by up to one 20 ms
     #: pose update: 1.2 deg at 60 deg/s), so it is matched but kept out of the map.
     max_turn_deg = 1.5
+    #: Scans (10 s) the map is young for: matched with the compass holding the heading.
+    young_scans = 100
 
     def __init__(
         self, sensor_offset: tuple[float, float] = (0.0, 0.0), *, loops: bool = False
@@ -189,12 +196,12 @@ class RobotScanMapper:
                 from services.mapping.slam import SlamMapper
 
                 self.mapper = SlamMapper(
-                    match=URG_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS, defer_loops=True,
                 )  # fmt: skip
             else:
                 self.mapper = Mapper(
-                    match=URG_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS,
                 )  # fmt: skip
             odometry = None
@@ -202,6 +209,9 @@ class RobotScanMapper:
             odometry = relative(self.last_pose, pose)
         self.last_pose = pose
         turning = odometry is not None and abs(odometry[2]) > math.radians(self.max_turn_deg)
+        front = self.mapper if isinstance(self.mapper, Mapper) else self.mapper.front
+        if front.stats.scans == self.young_scans:  # the map holds the heading from now
+            front.matcher = ScanMatcher(URG_MATCH)
         if odometry is not None:
             # The guess's heading is the compass's, not the last match's plus the wheels'
             # turn: the scan then refines it from where the compass holds it, and a match
