@@ -212,3 +212,30 @@ def test_map_png_shows_exactly_the_pgm_classes(tmp_path: Path) -> None:
     keep[-max(1, 100 // zoom) :, :] = False
     assert (pgm == 254).sum() > 100 and (pgm == 0).sum() > 20
     np.testing.assert_array_equal(sampled[keep], pgm[keep])
+
+
+def test_walls_are_published_where_the_beams_end_and_not_behind_them() -> None:
+    """A wall 3 m ahead seen 300 times through the URG's noise (sigma 2.25 cm there): cells
+    behind it collect stray hits that no beam ever clears. With ``wall_peak`` only the cells
+    where the beams end most are walls: all within 1.5 cells of it, its whole width still."""
+    rng = np.random.default_rng(0)
+    angles = np.radians(np.linspace(-30.0, 30.0, 121))
+    wall_x = 3.0
+    along = wall_x * np.tan(angles)
+
+    def occupied_x(settings: GridSettings) -> tuple[np.ndarray, int]:
+        grid = OccupancyGrid(settings)
+        for _ in range(300):
+            depth = wall_x + rng.normal(0.0, 0.0225, len(angles))
+            hits = np.stack((depth, along * depth / wall_x), axis=-1)
+            grid.update((0.0, 0.0), hits, np.hypot(hits[:, 0], hits[:, 1]))
+        rows, cols = np.nonzero(grid.probability() > 0.65)
+        centres = grid.cell_centres(rows, cols)
+        return centres[:, 0], len(np.unique(rows))
+
+    evidence_x, _ = occupied_x(GridSettings())
+    peak_x, peak_rows = occupied_x(GridSettings(wall_peak=0.2))
+    assert np.max(np.abs(evidence_x - wall_x)) > 0.06  # stray cells behind the wall
+    assert np.max(np.abs(peak_x - wall_x)) <= 0.06
+    wall_rows = int(np.ptp(along) / 0.04)
+    assert peak_rows >= 0.95 * wall_rows, (peak_rows, wall_rows)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import statistics
 import threading
 
 import pytest
@@ -30,11 +31,13 @@ def sensor(
 def test_ultrasonic_measures_the_echo(pin_factory: MockFactory) -> None:
     """On the wall clock and real threads, as on the robot. The echo thread's scheduling
     adds to the pulse (a millisecond of a loaded machine is 17 cm), so this checks the range
-    roughly; the next test checks it exactly on simulated time."""
+    roughly, by the median of five readings (one read behind a busy moment was 1.70 m, in
+    a CI run beside two other simulations); the next test checks it exactly on simulated
+    time."""
     us = sensor(pin_factory, 1.20)
-    reading = us.read()
-    assert reading.distance_m is not None
-    assert reading.distance_m == pytest.approx(1.20, abs=0.3)
+    readings = [us.read().distance_m for _ in range(5)]
+    assert all(r is not None for r in readings), readings
+    assert statistics.median(r for r in readings if r is not None) == pytest.approx(1.20, abs=0.3)
     us.close()
 
 

@@ -53,6 +53,16 @@ position however long the wall is seen, and free space cannot erode it; the stat
 then stays within 1.01 cm and 0.10 deg throughout (bench/drift.py). ``free_stop_m`` ends each beam's free update that far
 before its range (the textbook inverse sensor model) for a cleaner published map; it does
 not stop the creep by itself.
+
+What is published (``wall_peak``). Cells behind a wall are never crossed by a beam, so a
+stray hit there (the URG's noise is 2-4 cm at 3-5 m) stays as evidence for good: with the
+true poses, 12 % of a simulated hall strip's occupied cells lay 6-10 cm behind its walls.
+With ``wall_peak`` such a cell is published as unknown unless the endpoint field (above)
+reaches that share of its local maximum there, i.e. unless it is where the beams end most:
+the walls come out one or two cells thin, on the wall's mean position (100 % within 6 cm
+with the true poses, 94 % in the daemon's own map of the strip). The evidence, the
+matching and the occupancy layer are unchanged; only :meth:`OccupancyGrid.probability`
+reads it.
 """
 
 from __future__ import annotations
@@ -115,6 +125,10 @@ class GridSettings:
     free_max_m: float = 12.0
     #: What the matcher aligns scans to: "endpoints" or "occupancy" (see module doc).
     field: Literal["endpoints", "occupancy"] = "endpoints"
+    #: With ``field = "endpoints"``: a cell the evidence calls occupied is published as a
+    #: wall only where the endpoint field reaches this share of its local maximum, else as
+    #: unknown (None: every such cell is a wall); see "What is published" above.
+    wall_peak: float | None = None
     #: Fixed extent (min_x, min_y, max_x, max_y) in metres, or None to grow as needed.
     extent: tuple[float, float, float, float] | None = None
 
@@ -394,6 +408,11 @@ class OccupancyGrid:
         gain = float(self.kernel.sum()) if self.settings.inhibition == "eq1" else 1.0
         scaled = self.inhibited.astype(np.float64) / (gain if gain > 0.05 else 1.0)
         p: Array = 1.0 / (1.0 + np.exp(-scaled))
+        peak = self.settings.wall_peak
+        if peak is not None and self.settings.field == "endpoints":
+            rows, cols = p.shape
+            off_peak = (p > 0.5) & (self.pyramid[0][:rows, :cols] < peak)
+            p[off_peak] = 0.5
         return p
 
     def known(self) -> Array:
@@ -407,4 +426,6 @@ class OccupancyGrid:
         copy.__dict__.update(self.__dict__)
         copy.evidence = self.evidence.copy()
         copy.inhibited = self.inhibited.copy()
+        if self.settings.wall_peak is not None:  # what probability() reads of the pyramid
+            copy.pyramid = [self.pyramid[0].copy()]
         return copy

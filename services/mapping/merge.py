@@ -27,6 +27,10 @@ Array = np.ndarray[Any, Any]
 UNKNOWN = 255
 #: A cell this occupied (percent) or more is a wall: map_server's threshold, as map.pgm's.
 OCCUPIED_PERCENT = round(OCCUPIED_THRESH * 100)
+#: What registration matches: the walls, and the cells a robot's map holds at 50 % beside
+#: them (its evidence says occupied, its beams end elsewhere: ``GridSettings.wall_peak``).
+#: With the walls alone, one or two cells thin, five robots registered 26-28 cm off.
+MATCHED_PERCENT = 50
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,7 @@ class LikelihoodField:
 
     @classmethod
     def of(cls, robot: RobotMap, sigma_m: float = 0.1, levels: int = 3) -> LikelihoodField:
-        occupied = (robot.cells >= OCCUPIED_PERCENT) & (robot.cells != UNKNOWN)
+        occupied = (robot.cells >= MATCHED_PERCENT) & (robot.cells != UNKNOWN)
         step = 1 << (levels - 1)
         rows, cols = occupied.shape
         padded = np.zeros((-(-rows // step) * step, -(-cols // step) * step), dtype=np.uint8)
@@ -152,8 +156,8 @@ def register(
 
     The robot's frame is the compass's: its heading is held to the guess's within about
     ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander."""
-    pts = occupied_points(robot)
-    if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= OCCUPIED_PERCENT):
+    pts = occupied_points(robot, MATCHED_PERCENT)
+    if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= MATCHED_PERCENT):
         return guess, 0.0
     field = LikelihoodField.of(others)
     # A heading off by sigma costs as much as a misfit of 0.1 under every cell.

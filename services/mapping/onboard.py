@@ -46,6 +46,9 @@ ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
 #: 50 -> 79 %, hall-loop 29 -> 61 % (docs/mapping.md).
 URG_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=0.0)
 URG_YOUNG_MATCH = dataclasses.replace(URG_MATCH, prior_weight_theta=6400.0)
+#: The URG's map publishes its walls where its beams end most (``wall_peak``, see
+#: services/mapping/grid.py): the room's URG map 70 -> 97 % of wall cells within 6 cm.
+URG_GRID = GridSettings(wall_peak=0.2)
 
 
 def graph_available() -> bool:
@@ -196,12 +199,12 @@ class RobotScanMapper:
                 from services.mapping.slam import SlamMapper
 
                 self.mapper = SlamMapper(
-                    match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    URG_GRID, match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS, defer_loops=True,
                 )  # fmt: skip
             else:
                 self.mapper = Mapper(
-                    match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
+                    URG_GRID, match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS,
                 )  # fmt: skip
             odometry = None
