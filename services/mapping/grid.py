@@ -421,7 +421,8 @@ class OccupancyGrid:
 
     def snapshot(self) -> OccupancyGrid:
         """A copy that :meth:`probability`, :meth:`known` and the writers can read in another
-        thread while this grid goes on being updated (the matching pyramid is not copied)."""
+        thread while this grid goes on being updated (the matching pyramid is not copied, but
+        for its finest level when ``wall_peak`` makes :meth:`probability` read it)."""
         copy = object.__new__(OccupancyGrid)
         copy.__dict__.update(self.__dict__)
         copy.evidence = self.evidence.copy()

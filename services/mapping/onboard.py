@@ -219,5 +219,5 @@ class RobotScanMapper:
             # The guess's heading is the compass's, not the last match's plus the wheels'
             # turn: the scan then refines it from where the compass holds it, and a match
             # that went wrong is not carried on.
-            odometry = (*odometry[:2], math.remainder(pose[2] - self.mapper.pose[2], math.tau))
+            odometry = (*odometry[:2], math.remainder(pose[2] - front.pose[2], math.tau))
         return self.mapper.add(scan, odometry, insert=not turning)
