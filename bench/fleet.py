@@ -61,7 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     site = s.get("site_map", {})
     print(f"{args.robots} robots, {s['wall_time_s']} s wall; site map: "
           f"{site.get('occupied_cells', 0)} occupied cells, "
-          f"{100 * site.get('within_6_cm_of_a_wall', 0):.1f} % within 6 cm of a true wall")  # fmt: skip
+          f"{100 * site.get('within_6_cm_of_a_wall', 0):.1f} % within 6 cm of a true wall "
+          f"({100 * site.get('at_true_starts_within_6_cm', 0):.1f} % with the maps at their "
+          "true starts)")  # fmt: skip
+    own = s.get("robot_maps_within_6_cm", {})
+    print("each robot's own map within 6 cm: "
+          + ", ".join(f"{r} {100 * v:.1f} %" for r, v in own.items()))  # fmt: skip
     print(
         f"{'robot':6} {'configured m':>12} {'deg':>6} {'registered m':>12} {'deg':>6} {'score':>6} {'kB/s':>6}"
     )

@@ -34,8 +34,8 @@ from robot.sim.scenarios import scenario
 from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
-from services.mapping.mapper import Pose, relative
-from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, occupied_points
+from services.mapping.mapper import Pose, compose, relative
+from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, decode_grid, merge, occupied_points
 from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 
 SITE = "sim"
@@ -150,16 +150,29 @@ def _summarise(
     world = scenario("hall", seed).world
     summary: dict[str, Any] = {"robots": len(robots), "exit_codes": codes,
                                "wall_time_s": round(wall_s, 1)}  # fmt: skip
-    if site is not None:
-        # Back into the true frame through the first robot, to score against the walls.
-        shift = correction(placed[anchor], truth[anchor])
+    # Back into the true frame through the first robot, to score against the walls.
+    shift = correction(placed[anchor], truth[anchor])
+
+    def near_walls(site: RobotMap) -> tuple[int, float]:
         pts = occupied_points(site)
         c, s = math.cos(shift[2]), math.sin(shift[2])
         xy = np.stack((c * pts[:, 0] - s * pts[:, 1] + shift[0],
                        s * pts[:, 0] + c * pts[:, 1] + shift[1]), axis=-1)  # fmt: skip
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
-        summary["site_map"] = {"occupied_cells": len(pts),
-                               "within_6_cm_of_a_wall": round(float(near.mean()), 4)}  # fmt: skip
+        return len(pts), round(float(near.mean()), 4) if len(pts) else 0.0
+
+    if site is not None:
+        cells, within = near_walls(site)
+        summary["site_map"] = {"occupied_cells": cells, "within_6_cm_of_a_wall": within}
+        # The same maps placed at their true starts: what registration could reach with
+        # these maps (each robot's own frame is where its map started, a centimetre or two
+        # off its true start).
+        maps = {r: decode_grid(p) for r, p in station.maps.items() if r in truth}
+        at_truth = {r: compose(placed[anchor], relative(truth[anchor], truth[r])) for r in maps}
+        if maps:
+            summary["site_map"]["at_true_starts_within_6_cm"] = near_walls(
+                merge(maps, at_truth, site.resolution)
+            )[1]
         atomic_write(out / "site_map.png", _picture(site))
     summary["alignment"] = {
         r: {"configured_m_deg": [round(v, 4) for v in error(configured, r)],
@@ -169,11 +182,18 @@ def _summarise(
     }  # fmt: skip
     # Per second of the robot's simulated mission (the simulator runs faster than that).
     traffic = {}
-    for robot, sent in station.counts.bytes.items():
+    own: dict[str, float] = {}
+    for robot in robots:
         robot_summary = out / robot / "summary.json"
-        sim_s = json.loads(robot_summary.read_text())["sim_time_s"] if robot_summary.exists() else 0
-        traffic[robot] = round(sent / 1024 / sim_s, 1) if sim_s else None
+        read = json.loads(robot_summary.read_text()) if robot_summary.exists() else {}
+        sim_s = read.get("sim_time_s", 0)
+        sent = station.counts.bytes.get(robot)
+        if sent is not None:
+            traffic[robot] = round(sent / 1024 / sim_s, 1) if sim_s else None
+        if "occupancy_map" in read:  # the robot's own map, scored by its own simulator
+            own[robot] = read["occupancy_map"]["within_tolerance"]
     summary["traffic_kb_per_simulated_s"] = traffic
+    summary["robot_maps_within_6_cm"] = own
     summary["messages"] = dict(station.counts.robots)
     return summary
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -103,12 +104,16 @@ def test_every_scenario_runs_to_completion_against_its_truth(name: str, tmp_path
 
 
 def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
-    tmp_path: Path,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Round two pillars of the hall (35 m) with a URG and back to the first station. The
-    pose graph closes the loop, rebuilds the map, and ends within 8 cm of the truth (4.8 cm
-    and 0.16 degrees, seed 0; docs/mapping.md)."""
+    pose graph closes the loop and ends within 8 cm of the truth (5.2 cm and 0.01 degrees,
+    seed 0; docs/mapping.md). Its closures move the robot under the 5 cm that rebuilds the
+    map, so the threshold is lowered to 1 cm here: the rebuild runs in the daemon too."""
     pytest.importorskip("gtsam")
+    from services.mapping import slam
+
+    monkeypatch.setattr(slam, "SlamSettings", functools.partial(slam.SlamSettings, rebuild_m=0.01))
     summary = short_run(tmp_path, "hall-loop")
     stations = summary["stations"]
     assert len(stations) == 5 and all(s["reached"] for s in stations)
@@ -119,6 +124,20 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     assert urg["mapper"] == "pose graph" and urg["loop_closures_accepted"] >= 1, urg
     assert urg["map_rebuilds"] >= 1
     assert urg["final_pose_error_m"] < 0.08 and urg["final_yaw_error_deg"] < 1.5, urg
+
+
+def test_after_a_stretch_that_sees_nothing_the_compass_holds_the_new_walls(
+    tmp_path: Path,
+) -> None:
+    """The hall's middle strip: the URG sees nothing within its range for 35 s. The first
+    walls after were matched 1.2 degrees off, every match after followed them, and the robot
+    ended 14 cm and 1.2 degrees off with 69 % of its wall cells within 6 cm (seed 0); with
+    the compass holding the heading where the returns come back, 1.8 cm, 0.05 degrees and
+    82 % (docs/mapping.md)."""
+    urg = short_run(tmp_path, "hall@2/5")["occupancy_map"]
+    assert urg["source"] == "urg"
+    assert urg["final_yaw_error_deg"] < 0.4 and urg["final_pose_error_m"] < 0.06, urg
+    assert urg["within_tolerance"] >= 0.78, urg
 
 
 def test_a_busy_machine_maps_the_same_as_an_idle_one(

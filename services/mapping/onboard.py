@@ -154,6 +154,11 @@ class RobotScanMapper:
     max_turn_deg = 1.5
     #: Scans (10 s) the map is young for: matched with the compass holding the heading.
     young_scans = 100
+    #: A scan with fewer returns than this sees nothing to match (the hall's middle, beyond
+    #: the URG's 5.6 m); after ``blind_scans`` of them in a row (5 s of dead reckoning) the
+    #: map is young again for ``young_scans`` from where the returns come back.
+    blind_returns = 20
+    blind_scans = 50
 
     def __init__(
         self, sensor_offset: tuple[float, float] = (0.0, 0.0), *, loops: bool = False
@@ -162,6 +167,8 @@ class RobotScanMapper:
         self.loops = loops and graph_available()
         self.mapper: Mapper | SlamMapper | None = None
         self.last_pose: Pose | None = None
+        self._blind = 0
+        self._young_until = self.young_scans
 
     @property
     def pose(self) -> Pose | None:
@@ -213,7 +220,20 @@ class RobotScanMapper:
         self.last_pose = pose
         turning = odometry is not None and abs(odometry[2]) > math.radians(self.max_turn_deg)
         front = self.mapper if isinstance(self.mapper, Mapper) else self.mapper.front
-        if front.stats.scans == self.young_scans:  # the map holds the heading from now
+        scans = front.stats.scans
+        if int(np.count_nonzero(scan.valid())) < self.blind_returns:
+            self._blind += 1
+        else:
+            if self._blind >= self.blind_scans:
+                # Back from a stretch that saw nothing: the walls now in view are new to the
+                # map, and a match there is free to turn them, which every match after
+                # follows. In the hall's middle strip (seed 0) the URG sees nothing for 35 s;
+                # the first walls after were mapped 1.2 deg off, and the robot ended 14 cm
+                # off; with the compass holding them, 0.05 deg and 2 cm (docs/mapping.md).
+                self._young_until = scans + self.young_scans
+                front.matcher = ScanMatcher(URG_YOUNG_MATCH)
+            self._blind = 0
+        if scans == self._young_until:  # the map holds the heading from now
             front.matcher = ScanMatcher(URG_MATCH)
         if odometry is not None:
             # The guess's heading is the compass's, not the last match's plus the wheels'
