@@ -130,7 +130,9 @@ class LikelihoodField:
         occupied = (robot.cells >= MATCHED_PERCENT) & (robot.cells != UNKNOWN)
         step = 1 << (levels - 1)
         rows, cols = occupied.shape
-        padded = np.zeros((-(-rows // step) * step, -(-cols // step) * step), dtype=np.uint8)
+        # Padded to whole coarse cells with free space: a zero is a wall to the distance
+        # transform, and a padding of walls drew every cell near the edge onto it.
+        padded = np.ones((-(-rows // step) * step, -(-cols // step) * step), dtype=np.uint8)
         padded[:rows, :cols] = ~occupied
         distance = cv2.distanceTransform(padded, cv2.DIST_L2, 5) * robot.resolution
         field = np.exp(-(distance**2) / (2 * sigma_m**2)).astype(np.float32)
@@ -152,24 +154,55 @@ def register(
 ) -> tuple[Pose, float]:
     """``robot``'s placement in the site frame, refined from ``guess`` by matching its
     occupied cells to the walls of ``others`` (the site map without it, unrotated); with the
-    match's score (the mean likelihood under the cells, 0-1; 0: too little to match).
+    match's score (the mean likelihood under the cells matched, 0-1; 0: too little to match).
 
+    Only the cells that land, at ``guess``, where the others' map knows something (free or
+    occupied) are matched: a wall the others never saw is no evidence of where the robot is.
+    Two robots see a pillar from its two sides, each face in the other's unknown, and the
+    field would pull each face onto the other (five robots: 15-20 cm off across the hall).
     The robot's frame is the compass's: its heading is held to the guess's within about
     ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander."""
     pts = occupied_points(robot, MATCHED_PERCENT)
     if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= MATCHED_PERCENT):
+        return guess, 0.0
+    pts = pts[:: max(1, len(pts) // 3000)]
+    pts = pts[_known_at(others, pts, guess)]
+    if len(pts) < MIN_MATCHED_CELLS:
         return guess, 0.0
     field = LikelihoodField.of(others)
     # A heading off by sigma costs as much as a misfit of 0.1 under every cell.
     theta_weight = 0.01 / math.radians(heading_sigma_deg) ** 2
     matcher = ScanMatcher(MatchSettings(iterations=(10, 10, 20), search_deg=search_deg,
                                         prior_weight_theta=theta_weight))  # fmt: skip
-    found = matcher.match(field, pts[:: max(1, len(pts) // 3000)], guess, prior=guess)
+    found = matcher.match(field, pts, guess, prior=guess)
     return found.pose, found.score
 
 
-#: A match scoring less than this (mean likelihood under the robot's walls) is not
-#: trusted: the robot keeps the placement it had (r2 of three matched at 0.25, 37 cm off).
+#: Fewer of a robot's cells than this where the others' map knows something: nothing to
+#: register it by.
+MIN_MATCHED_CELLS = 50
+
+
+def _known_at(site: RobotMap, pts: Array, pose: Pose) -> Array:
+    """Which of ``pts`` (a robot's frame) land on a cell of ``site`` that is not unknown
+    when the robot's frame is at ``pose``."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    cells = np.floor(
+        (np.stack((x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]), -1)
+         - site.origin[:2]) / site.resolution
+    ).astype(np.intp)  # fmt: skip
+    rows, cols = site.cells.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
+    known = np.zeros(len(pts), dtype=bool)
+    known[inside] = site.cells[cells[inside, 1], cells[inside, 0]] != UNKNOWN
+    return known
+
+
+#: A match scoring less than this (mean likelihood under the robot's walls matched) is not
+#: trusted: the robot keeps the placement it had. The simulated fleet's matches score
+#: 0.91-0.99 (before only the cells on the others' known ground were matched, every cell
+#: counted and r2 of three matched at 0.25, 37 cm off).
 MIN_MATCH_SCORE = 0.5
 
 
