@@ -21,6 +21,7 @@ by draining the port, so the next scan starts clean.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,6 +100,42 @@ class UrgScan:
     @property
     def error_codes(self) -> int:
         return int(np.count_nonzero(self.values_mm < MIN_VALID_MM))
+
+
+class SensorClock:
+    """When a scan was taken, on the host's clock, from the sensor's own timestamp.
+
+    The reply comes after the scan, by the time the sensor waited for the turn to finish
+    and the transfer took; the pose the scan is matched from is the pose at the scan's own
+    time, or a robot turning at 15 deg/s would have every scan a degree or more off. The
+    sensor's timestamp is a 24-bit millisecond counter (it wraps after 4.7 hours) on a clock
+    of its own. The host time of a timestamp is the timestamp plus the smallest delay from
+    it to a reply's arrival over the last ``window`` scans (so it is late by the quickest
+    reply's delay, a transfer's few ms), never later than the reply's arrival. Over a
+    window the two crystals drift apart by microseconds, so the minimum follows them; a
+    delay more than ``jump_s`` off the others is a clock that jumped (a sensor that
+    restarted), and the window starts over."""
+
+    WRAP_MS = 1 << 24
+
+    def __init__(self, window: int = 50, jump_s: float = 1.0) -> None:
+        self._delays: deque[int] = deque(maxlen=window)
+        self.jump_ns = int(jump_s * 1e9)
+        self._last_ms: int | None = None
+        self._turns = 0
+
+    def host_ns(self, timestamp_ms: int, received_ns: int) -> int:
+        """The host time (ns) of a scan stamped ``timestamp_ms`` whose reply arrived at
+        ``received_ns``."""
+        if self._last_ms is not None and timestamp_ms < self._last_ms - self.WRAP_MS // 2:
+            self._turns += 1  # the counter wrapped
+        self._last_ms = timestamp_ms
+        sensor_ns = (timestamp_ms + self._turns * self.WRAP_MS) * 1_000_000
+        delay = received_ns - sensor_ns
+        if self._delays and abs(delay - min(self._delays)) > self.jump_ns:
+            self._delays.clear()
+        self._delays.append(delay)
+        return min(sensor_ns + min(self._delays), received_ns)
 
 
 class Urg04lx:

@@ -113,7 +113,8 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                 angles = UrgParameters(ares=ares, amin=amin, amax=amax, afrt=afrt).angles()
                 urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
                 px, py, pyaw = (float(v) for v in m["odometry_pose"])
-                urg_map.add(Scan(urg.ranges_m, angles, int(m["stamp_ns"]) / 1e9), (px, py, pyaw))
+                taken_ns = int(m.get("taken_ns", m["stamp_ns"]))  # older recordings: arrival
+                urg_map.add(Scan(urg.ranges_m, angles, taken_ns / 1e9), (px, py, pyaw))
                 urg_map.close_loops()  # as the daemon does, after each scan's match
             elif topic == "/sweep/step":
                 point = _point(m, history, filter_, head)

@@ -141,9 +141,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         {
             "values_mm": {**_array(_INT), "description": "ranges in mm; under 20 an error code"},
             "timestamp_ms": {**_INT, "description": "the sensor's own clock"},
+            "taken_ns": {**_INT, "description": "when the scan was taken, host clock (ns)"},
             "steps": {**_array(_INT, 4), "description": "amin, amax, ares, afrt"},
-            "odometry_pose": {**_POSE, "description": "x m, y m, yaw rad"},
+            "odometry_pose": {**_POSE, "description": "x m, y m, yaw rad, at taken_ns"},
         },
+        required=["values_mm", "timestamp_ms", "steps", "odometry_pose"],
     ),
     "/raw/motion": _message(
         "robotd.MotionEvent",

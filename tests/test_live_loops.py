@@ -26,9 +26,9 @@ from services.mapping.mapper import Pose, Scan
 from services.stream import LiveStream
 from services.workers import DeviceWorker
 
-#: Round the pillar at (5, 5) m, 3 m out, in 5 cm steps (under a degree of turn a scan, so
-#: every scan goes into the map), twice.
-RADIUS_M, STEP_M, LAPS = 3.0, 0.05, 2
+#: Round the pillar at (5, 5) m, 3 m out, in 3 cm steps (0.57 degrees of turn a scan,
+#: under RobotScanMapper.max_turn_deg, so every scan goes into the map), twice.
+RADIUS_M, STEP_M, LAPS = 3.0, 0.03, 2
 
 
 def loop_scans() -> list[tuple[Scan, Pose]]:

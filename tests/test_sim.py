@@ -107,7 +107,7 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Round two pillars of the hall (35 m) with a URG and back to the first station. The
-    pose graph closes the loop and ends within 8 cm of the truth (5.2 cm and 0.01 degrees,
+    pose graph closes the loop and ends within 8 cm of the truth (4.9 cm and 0.08 degrees,
     seed 0; docs/mapping.md). Its closures move the robot under the 5 cm that rebuilds the
     map, so the threshold is lowered to 1 cm here: the rebuild runs in the daemon too."""
     pytest.importorskip("gtsam")
@@ -133,7 +133,8 @@ def test_after_a_stretch_that_sees_nothing_the_compass_holds_the_new_walls(
     walls after were matched 1.2 degrees off, every match after followed them, and the robot
     ended 14 cm and 1.2 degrees off with 69 % of its wall cells within 6 cm (seed 0); with
     the compass holding the heading where the returns come back, 1.8 cm, 0.05 degrees and
-    82 % (docs/mapping.md)."""
+    82 % (and with the scans taken while steering kept out of the map too, 1.6 cm, 0.24
+    degrees and 89 %; docs/mapping.md)."""
     urg = short_run(tmp_path, "hall@2/5")["occupancy_map"]
     assert urg["source"] == "urg"
     assert urg["final_yaw_error_deg"] < 0.4 and urg["final_pose_error_m"] < 0.06, urg

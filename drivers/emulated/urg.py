@@ -37,10 +37,15 @@ def _item(text: bytes) -> bytes:
 
 
 class UrgEmulator(PtyDevice):
-    """The sensor end of a pty; ``source`` gives each scan's 682 values in mm."""
+    """The sensor end of a pty; ``source`` gives each scan's 682 values in mm, ``clock`` the
+    sensor's time in seconds when it takes one (its timestamp, in ms; without a clock the
+    timestamp steps 100 ms a scan)."""
 
-    def __init__(self, source: Callable[[], Array] | None = None) -> None:
+    def __init__(
+        self, source: Callable[[], Array] | None = None, clock: Callable[[], float] | None = None
+    ) -> None:
         super().__init__()
+        self.clock = clock
         self.source = source or (lambda: np.full(_PARAMETERS.beams, 1000, dtype=np.int64))
         self.laser_on = False
         self.scip2 = False
@@ -99,6 +104,7 @@ class UrgEmulator(PtyDevice):
             if not self.laser_on:
                 return answer(b"10")  # laser is off
             start, end = int(command[2:6]), int(command[6:10])
+            taken = None if self.clock is None else self.clock()
             values = np.asarray(self.source(), dtype=np.int64)
             values = values[start - _PARAMETERS.amin : end - _PARAMETERS.amin + 1]
             data = b"".join(encode(int(v), 3) for v in values)
@@ -108,7 +114,8 @@ class UrgEmulator(PtyDevice):
                 broken = bytearray(lines[len(lines) // 2])
                 broken[-2] = 0x30 + ((broken[-2] - 0x30 + 1) & 0x3F)
                 lines[len(lines) // 2] = bytes(broken)
-            self.time_ms = (self.time_ms + 100) & 0xFFFFFF
+            step = self.time_ms + 100 if taken is None else round(taken * 1000)
+            self.time_ms = step & 0xFFFFFF  # the sensor's 24-bit millisecond counter
             return answer(b"00", _line(encode(self.time_ms, 4)), *lines)
         return answer(b"0E")  # unknown command
 

@@ -233,7 +233,7 @@ class SimRobot:
             self._urg_scanner = SimScanner(
                 self.world, (0.0, 0.0, 0.0), config.urg.height_m, seed=seed + 11
             )
-            self.urg = UrgEmulator(self._urg_scan)
+            self.urg = UrgEmulator(self._urg_scan, clock=self.timing.monotonic)
             self.urg_port = self.urg.port_name
         #: Opens the recording's files: this one fills up after 32 kB (``recording.disk_full``).
         self.file_opener = enospc_opener(32 * 1024) if "recording.disk_full" in faults else None

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 from drivers.errors import SensorError
-from drivers.urg import Urg04lx
+from drivers.urg import SensorClock, Urg04lx
 from services.mapping.files import occupancy_percent
 from services.mapping.grid import OccupancyGrid
 from services.mapping.mapper import Pose, Scan
@@ -172,6 +172,7 @@ class LiveMapping:
         loop = asyncio.get_running_loop()
         await heading_trusted.wait()
         params = urg.parameters
+        clock = SensorClock()
         while True:
             try:
                 scan = await bus.call(urg.scan)
@@ -180,9 +181,10 @@ class LiveMapping:
                 log.warning("urg scan failed error=%s", exc)
                 await asyncio.sleep(period_s)
                 continue
-            now = loop.time()
-            stamp_ns = int(now * 1e9)
-            here = pose.latest()
+            stamp_ns = int(loop.time() * 1e9)
+            # The pose when the scan was taken, not when its reply came in.
+            taken_ns = clock.host_ns(scan.timestamp_ms, stamp_ns)
+            here = pose.pose_at(taken_ns)
             odometry = (here.x_m, here.y_m, here.yaw_rad)
             self.recorder.record(
                 "/raw/urg",
@@ -190,12 +192,13 @@ class LiveMapping:
                 {
                     "values_mm": scan.values_mm.tolist(),
                     "timestamp_ms": scan.timestamp_ms,
+                    "taken_ns": taken_ns,
                     "steps": [params.amin, params.amax, params.ares, params.afrt],
                     "odometry_pose": list(odometry),
                 },
             )
             await self.map_urg_scan(
-                Scan(scan.ranges_m, scan.angles_rad, stamp_ns / 1e9), odometry, stamp_ns
+                Scan(scan.ranges_m, scan.angles_rad, taken_ns / 1e9), odometry, stamp_ns
             )
             await asyncio.sleep(period_s)
 

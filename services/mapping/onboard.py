@@ -148,10 +148,13 @@ class RobotScanMapper:
     :meth:`close_loops`, which the daemon runs as a call of its own on the mapping worker.
     """
 
-    #: Largest turn between two scans (0.1 s apart) that still goes into the map, degrees:
-    #: while the robot turns fast a scan smears (the pose lags the body by up to one 20 ms
-    #: pose update: 1.2 deg at 60 deg/s), so it is matched but kept out of the map.
-    max_turn_deg = 1.5
+    #: Largest turn between two scans (0.1 s apart) that still goes into the map, degrees.
+    #: While the robot turns, the wheels' heading is off by up to one encoder tick (3.9
+    #: degrees until the other wheel ticks too) and the pose lags the body by up to one
+    #: 20 ms pose update, so a scan is matched but kept out of the map. At 1.5 (15 deg/s)
+    #: the walls seen while the robot steered smeared: hall strips' maps 76-86 % within
+    #: 6 cm; at 0.75, 82-96 % (docs/mapping.md).
+    max_turn_deg = 0.75
     #: Scans (10 s) the map is young for: matched with the compass holding the heading.
     young_scans = 100
     #: A scan with fewer returns than this sees nothing to match (the hall's middle, beyond
