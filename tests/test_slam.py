@@ -56,3 +56,20 @@ def test_a_scan_of_another_place_is_not_a_loop() -> None:
     pts, _ = slam.points(scan_at(1, other.pose))
     own = slam.refiner.match(grid, pts, (0.0, 0.0, 0.0)).score
     assert slam._search(grid, pts, (0.0, 0.0, 0.0), 0.5) is None, own
+
+
+def test_a_fit_on_the_search_windows_edge_is_no_loop() -> None:
+    """The robot is back 1.45 m from where its estimate says, within a coarse cell (16 cm)
+    of the +-1.5 m window's edge. A fit there is a maximum the search has not seen round,
+    and in a place that repeats itself a false one (round a pillar, one was 2 m off and
+    moved the robot 0.4 m), so it is not taken, not even this true one: the next search,
+    from a better estimate, finds it. (Intel with the rule: 0.049 -> 0.044 m.)"""
+    drawn, _ = drift_worlds.draw(3, 0)
+    slam, grid = submap_of(3, drawn.pose)
+    truth_local = (0.3, -0.1, math.radians(5.0))
+    pts, _ = slam.points(scan_at(3, compose(drawn.pose, truth_local), seed=99))
+    own = slam.refiner.match(grid, pts, truth_local).score
+    x, y, th = truth_local
+    assert slam._search(grid, pts, (x - 1.45, y + 0.2, th), own) is None
+    found = slam._search(grid, pts, (x - 1.0, y + 0.2, th), own)
+    assert found is not None and math.hypot(found[0] - x, found[1] - y) < 0.02, found

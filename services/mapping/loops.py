@@ -109,9 +109,22 @@ class LoopSearch:
             refined = self.refiner.match(field, pts, candidate)
             if winner is None or refined.score > winner[0]:
                 winner = (refined.score, refined.pose)
-        if winner is None or winner[0] < needed:
+        if winner is None or winner[0] < needed or self._at_edge(field, guess, winner[1]):
             return None
         return winner[1]
+
+    def _at_edge(self, field: MatchField, guess: Pose, found: Pose) -> bool:
+        """Whether ``found`` lies on the search window's edge or beyond it (within one
+        coarse cell of it): there the best fit is no maximum the search has seen round, and
+        in a place that repeats itself it is a false one. Round a pillar, one lap's first
+        closure was taken 2 m off, at the window's corner. (A direct match from the guess
+        that fits is taken as it is: it is the nearest fit, not the window's best.)"""
+        margin = field.resolution * (1 << (field.levels - 1))
+        dth = abs(math.degrees(math.remainder(found[2] - guess[2], math.tau)))
+        return (
+            max(abs(found[0] - guess[0]), abs(found[1] - guess[1])) > self.window_m - margin
+            or dth > self.window_deg - self.step_deg / 2
+        )
 
     def candidates(self, field: MatchField, pts: Array, guess: Pose) -> list[Pose]:
         """Each heading's best whole-cell offset on the coarsest level, best heading first."""
