@@ -135,7 +135,7 @@ class SensorClock:
         if self._delays and abs(delay - min(self._delays)) > self.jump_ns:
             self._delays.clear()
         self._delays.append(delay)
-        return min(sensor_ns + min(self._delays), received_ns)
+        return sensor_ns + min(self._delays)  # at most sensor_ns + delay: the arrival
 
 
 class Urg04lx:

@@ -35,7 +35,14 @@ from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
 from services.mapping.mapper import Pose, compose, relative
-from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, decode_grid, merge, occupied_points
+from services.mapping.merge import (
+    OCCUPIED_PERCENT,
+    RobotMap,
+    decode_grid,
+    merge,
+    occupied_points,
+    transformed,
+)
 from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 
 SITE = "sim"
@@ -155,9 +162,7 @@ def _summarise(
 
     def near_walls(site: RobotMap) -> tuple[int, float]:
         pts = occupied_points(site)
-        c, s = math.cos(shift[2]), math.sin(shift[2])
-        xy = np.stack((c * pts[:, 0] - s * pts[:, 1] + shift[0],
-                       s * pts[:, 0] + c * pts[:, 1] + shift[1]), axis=-1)  # fmt: skip
+        xy = transformed(pts, shift)
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
         return len(pts), round(float(near.mean()), 4) if len(pts) else 0.0
 

@@ -62,8 +62,9 @@ def test_a_pillar_seen_from_its_two_sides_does_not_pull_the_maps_together(
 ) -> None:
     """Each robot saw the pillars' other face, which lies in the other's unknown: matched,
     the field pulls each face onto the other, 0.2 m apart. Only the cells that land where
-    the others' map knows something are matched: from 10-18 cm off, east is placed within
-    6 cm (1.5-5.7 cm); matching every cell, 13-18 cm off, all of it toward the west."""
+    the others' map knows something are matched: from 8-15 cm off, east is placed within
+    7 cm (0-6.4 cm, 3.4 cm on average); matching every cell, 13-18 cm off, all of it
+    toward the west."""
     errors = _errors()
     assert max(errors) < 0.07 and sum(errors) / len(errors) < 0.04, errors
     monkeypatch.setattr(merge, "_known_at", lambda site, pts, pose: np.ones(len(pts), bool))

@@ -71,14 +71,20 @@ def _log_odds(cells: Array) -> Array:
     return odds
 
 
+def transformed(pts: Array, pose: Pose) -> Array:
+    """(N, 2) points of a frame at ``pose``, in the frame ``pose`` is given in."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    u, v = pts[:, 0], pts[:, 1]
+    out: Array = np.stack((x + c * u - s * v, y + s * u + c * v), axis=-1)
+    return out
+
+
 def occupied_points(robot: RobotMap, threshold: int = OCCUPIED_PERCENT) -> Array:
     """Centres of the cells at or above ``threshold`` percent, in the robot's frame."""
     rows, cols = np.nonzero((robot.cells >= threshold) & (robot.cells != UNKNOWN))
-    u, v = (cols + 0.5) * robot.resolution, (rows + 0.5) * robot.resolution
-    x0, y0, th = robot.origin
-    c, s = math.cos(th), math.sin(th)
-    pts: Array = np.stack((x0 + c * u - s * v, y0 + s * u + c * v), axis=-1)
-    return pts
+    centres = np.stack(((cols + 0.5) * robot.resolution, (rows + 0.5) * robot.resolution), -1)
+    return transformed(centres, robot.origin)
 
 
 def merge(maps: dict[str, RobotMap], placements: dict[str, Pose], resolution: float) -> RobotMap:
@@ -186,12 +192,7 @@ MIN_MATCHED_CELLS = 50
 def _known_at(site: RobotMap, pts: Array, pose: Pose) -> Array:
     """Which of ``pts`` (a robot's frame) land on a cell of ``site`` that is not unknown
     when the robot's frame is at ``pose``."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    cells = np.floor(
-        (np.stack((x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]), -1)
-         - site.origin[:2]) / site.resolution
-    ).astype(np.intp)  # fmt: skip
+    cells = np.floor((transformed(pts, pose) - site.origin[:2]) / site.resolution).astype(np.intp)
     rows, cols = site.cells.shape
     inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
     known = np.zeros(len(pts), dtype=bool)

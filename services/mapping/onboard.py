@@ -37,9 +37,10 @@ ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
 #: pull toward it (6,400 per rad^2) a match kept that error and smeared every wall: 44-52 %
 #: of a hall strip's wall cells within 6 cm of the true walls, 51 % in the room. So once
 #: the map holds the heading, the match is not pulled toward the compass's at all. Only
-#: while the map is young (its first ``RobotScanMapper.young_scans``) does the compass
-#: hold it (URG_YOUNG_MATCH): a map of a few scans, matched through the first turn, let its
-#: frame settle 1.3 degrees off the compass's, and nothing brought it back. The pull toward
+#: while the map is young (its first ``RobotScanMapper.young_scans``, and as many after a
+#: stretch that saw nothing) does the compass hold it (URG_YOUNG_MATCH): a map of a few
+#: scans, matched through the first turn, let its frame settle 1.3 degrees off the
+#: compass's, and nothing brought it back. The pull toward
 #: the guessed position is strong (a sigma of 1.8 cm per scan): along a corridor wall the
 #: scan cannot place the robot, the wheels can. Short pattern, seed 0, share of wall cells
 #: within 6 cm before and after: room 51 -> 70 %, hall strips 1 and 5 of 5 44-52 -> 81 % and
@@ -171,7 +172,11 @@ class RobotScanMapper:
         self.mapper: Mapper | SlamMapper | None = None
         self.last_pose: Pose | None = None
         self._blind = 0
+        #: The map is young (the compass holds the heading) until its front end's scan
+        #: count reaches this.
         self._young_until = self.young_scans
+        self._young = ScanMatcher(URG_YOUNG_MATCH)
+        self._mapped = ScanMatcher(URG_MATCH)
 
     @property
     def pose(self) -> Pose | None:
@@ -234,10 +239,8 @@ class RobotScanMapper:
                 # the first walls after were mapped 1.2 deg off, and the robot ended 14 cm
                 # off; with the compass holding them, 0.05 deg and 2 cm (docs/mapping.md).
                 self._young_until = scans + self.young_scans
-                front.matcher = ScanMatcher(URG_YOUNG_MATCH)
             self._blind = 0
-        if scans == self._young_until:  # the map holds the heading from now
-            front.matcher = ScanMatcher(URG_MATCH)
+        front.matcher = self._young if scans < self._young_until else self._mapped
         if odometry is not None:
             # The guess's heading is the compass's, not the last match's plus the wheels'
             # turn: the scan then refines it from where the compass holds it, and a match
