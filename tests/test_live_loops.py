@@ -11,6 +11,7 @@ blocked the loop would hang this test (it fails at the timeout instead).
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import threading
 from typing import Any
@@ -61,7 +62,16 @@ class Sink:
         self.sent.append(("path", len(poses)))
 
 
-def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishing() -> None:
+def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from services.mapping import slam as slam_module
+
+    # The poses given are the truth: a closure moves the robot millimetres, under the 5 cm
+    # that rebuilds the map, so the threshold is lowered here and the rebuild runs too.
+    monkeypatch.setattr(
+        slam_module, "SlamSettings", functools.partial(slam_module.SlamSettings, rebuild_m=0.0)
+    )
     scans = loop_scans()
     held, release = threading.Event(), threading.Event()
     ticks_while_held: list[bool] = []
@@ -116,8 +126,9 @@ def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishi
     assert len(ticks_while_held) == 50 and all(ticks_while_held)
     slam: Any = maps.urg.mapper
     assert slam.stats.loops_accepted >= 1, (slam.stats.loops_accepted, slam.stats.loops_rejected)
+    assert slam.stats.rebuilds >= 1
     # The map and its path went out with the closure, the path the graph's (every scan):
-    # once a second the path has 1, 11, 21, ... poses (the map starts at the second scan),
+    # once a second the path has 1, 11, 21, ... poses (from the map's first scan),
     # at once after a closure whatever it has then (and the cadence restarts from there).
     paths = [n for what, n in sink.sent if what == "path"]
     assert paths == sorted(paths) and paths[-1] <= len(scans) - 1, paths

@@ -239,3 +239,34 @@ def test_walls_are_published_where_the_beams_end_and_not_behind_them() -> None:
     assert np.max(np.abs(peak_x - wall_x)) <= 0.06
     wall_rows = int(np.ptp(along) / 0.04)
     assert peak_rows >= 0.95 * wall_rows, (peak_rows, wall_rows)
+
+
+def test_the_urg_map_takes_a_scan_only_once_the_heading_has_held_for_five_scans(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """After a turn the fused heading creeps on (the compass pulling it round) by under
+    0.75 degrees a scan, while the body has stopped: those scans are matched, not mapped,
+    until the heading has held for ``steady_scans`` in a row; the map also starts only then
+    (the old rule, one scan under the limit, mapped scan 11 and started at scan 1)."""
+    from services.mapping.onboard import RobotScanMapper
+
+    headings = [0.0] * 8 + [10.0, 20.0, 27.0, 27.5, 28.0, 28.5, 29.0, 29.5, 30.0, 30.0, 30.0]
+    true = [0.0] * 8 + [10.0, 20.0] + [30.0] * 9
+    world, angles = scenario("room").world, urg_angles()
+    mapped: list[int] = []
+    current = [0]
+    insert = Mapper.insert
+
+    def spy(self: Mapper, *args: object, **kwargs: object) -> None:
+        mapped.append(current[0])
+        insert(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Mapper, "insert", spy)
+    urg = RobotScanMapper()
+    assert RobotScanMapper.steady_scans == 5
+    for k, (guess, body) in enumerate(zip(headings, true, strict=True)):
+        current[0] = k
+        at = (POSE[0], POSE[1], math.radians(body))
+        ranges = SimScanner(world, at, 0.3, seed=k).scan_mm(0.0) / 1000.0
+        urg.add(Scan(ranges, angles, 0.1 * k), (POSE[0], POSE[1], math.radians(guess)))
+    assert mapped == [5, 6, 7, 15, 16, 17, 18]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -103,17 +102,14 @@ def test_every_scenario_runs_to_completion_against_its_truth(name: str, tmp_path
         assert (tmp_path / "path.geojson").exists()
 
 
-def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_the_hall_loop_comes_back_to_its_start_on_a_map_that_holds(tmp_path: Path) -> None:
     """Round two pillars of the hall (35 m) with a URG and back to the first station. The
-    pose graph closes the loop and ends within 8 cm of the truth (4.9 cm and 0.08 degrees,
-    seed 0; docs/mapping.md). Its closures move the robot under the 5 cm that rebuilds the
-    map, so the threshold is lowered to 1 cm here: the rebuild runs in the daemon too."""
+    pose graph searches for the loop where the robot comes back; its scan matching alone
+    now holds the map (1.4 cm and 0.14 degrees off at the end, 91 % of the map's cells
+    within 6 cm of a wall, seed 0), and the candidates, a few centimetres from where the
+    robot already is, score under the threshold (docs/mapping.md). The closure itself, and
+    the rebuild after it, are tests/test_live_loops.py's."""
     pytest.importorskip("gtsam")
-    from services.mapping import slam
-
-    monkeypatch.setattr(slam, "SlamSettings", functools.partial(slam.SlamSettings, rebuild_m=0.01))
     summary = short_run(tmp_path, "hall-loop")
     stations = summary["stations"]
     assert len(stations) == 5 and all(s["reached"] for s in stations)
@@ -121,9 +117,10 @@ def test_the_hall_loop_comes_back_to_its_start_and_the_graph_closes_the_loop(
     # Back where it started, to its odometry's drift over the loop (6 cm).
     assert abs(first["x_m"] - last["x_m"]) < 0.15 and abs(first["y_m"] - last["y_m"]) < 0.15
     urg = summary["occupancy_map"]
-    assert urg["mapper"] == "pose graph" and urg["loop_closures_accepted"] >= 1, urg
-    assert urg["map_rebuilds"] >= 1
-    assert urg["final_pose_error_m"] < 0.08 and urg["final_yaw_error_deg"] < 1.5, urg
+    assert urg["mapper"] == "pose graph", urg
+    assert urg["loop_closures_accepted"] + urg["loop_closures_rejected"] >= 1, urg
+    assert urg["final_pose_error_m"] < 0.04 and urg["final_yaw_error_deg"] < 0.5, urg
+    assert urg["within_tolerance"] >= 0.85, urg
 
 
 def test_after_a_stretch_that_sees_nothing_the_compass_holds_the_new_walls(
@@ -134,11 +131,12 @@ def test_after_a_stretch_that_sees_nothing_the_compass_holds_the_new_walls(
     ended 14 cm and 1.2 degrees off with 69 % of its wall cells within 6 cm (seed 0); with
     the compass holding the heading where the returns come back, 1.8 cm, 0.05 degrees and
     82 % (and with the scans taken while steering kept out of the map too, 1.6 cm, 0.24
-    degrees and 89 %; docs/mapping.md)."""
+    degrees and 89 %; with a scan mapped only after five steady ones, 1.4 cm, 0.03 degrees
+    and 99.9 %; docs/mapping.md)."""
     urg = short_run(tmp_path, "hall@2/5")["occupancy_map"]
     assert urg["source"] == "urg"
-    assert urg["final_yaw_error_deg"] < 0.4 and urg["final_pose_error_m"] < 0.06, urg
-    assert urg["within_tolerance"] >= 0.78, urg
+    assert urg["final_yaw_error_deg"] < 0.2 and urg["final_pose_error_m"] < 0.04, urg
+    assert urg["within_tolerance"] >= 0.95, urg
 
 
 def test_a_busy_machine_maps_the_same_as_an_idle_one(

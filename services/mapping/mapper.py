@@ -165,9 +165,18 @@ class Mapper:
         """Valid beams as (N, 2) points in the base frame, and their ranges."""
         return base_points(scan, self.sensor_offset)
 
-    def add(self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True) -> Pose:
+    def add(
+        self,
+        scan: Scan,
+        odometry: Pose | None = None,
+        *,
+        insert: bool = True,
+        heading: float | None = None,
+    ) -> Pose:
         """Localise ``scan`` (given the odometry increment since the last scan), then map it
-        (unless ``insert`` is False: matched only)."""
+        (unless ``insert`` is False: matched only). ``heading``: the guess's heading, where
+        a sensor gives one outright (a compass); the odometry still says whether the robot
+        moved."""
         pts, ranges = self.points(scan)
         unchanged, reference = self._unchanged(scan)
         wheels_still = True
@@ -180,7 +189,9 @@ class Mapper:
         still = unchanged and wheels_still
         # A robot that stands is compared with the scan it stopped at until it moves.
         self._reference = reference if still else None
-        return self.add_points(pts, ranges, odometry, scan.time_s, insert=insert, still=still)
+        return self.add_points(
+            pts, ranges, odometry, scan.time_s, insert=insert, still=still, heading=heading
+        )
 
     @staticmethod
     def _within(motion: Pose, metres: float, degrees: float) -> bool:
@@ -222,6 +233,7 @@ class Mapper:
         *,
         insert: bool = True,
         still: bool = False,
+        heading: float | None = None,
     ) -> Pose:
         """:meth:`add` for a scan already turned into base-frame points (N, 2) and ranges
         (``still``: the scan and the odometry say the robot stood still, see
@@ -241,6 +253,8 @@ class Mapper:
             # matched motion again.
             motion = self.velocity if odometry is None else self.wheels.correct(odometry)
             guess = compose(self.pose, motion)
+            if heading is not None:
+                guess = (guess[0], guess[1], heading)
         if self.stats.scans >= self.settle_scans and len(pts) >= 3:
             result = self.matcher.match(
                 self.grid, pts, guess, prior=guess, weights=weights, search_deg=search

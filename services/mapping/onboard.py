@@ -156,6 +156,12 @@ class RobotScanMapper:
     #: the walls seen while the robot steered smeared: hall strips' maps 76-86 % within
     #: 6 cm; at 0.75, 82-96 % (docs/mapping.md).
     max_turn_deg = 0.75
+    #: Scans in a row the turn must stay under ``max_turn_deg`` before one goes into the
+    #: map (or starts it): after a turn the wheels' heading has stopped but the compass is
+    #: still pulling it round (the fusion's time constant), 1-8 degrees off the body for
+    #: a few tenths of a second, and a scan seen then, taken as still, laid its walls that
+    #: far round (docs/mapping.md).
+    steady_scans = 5
     #: Scans (10 s) the map is young for: matched with the compass holding the heading.
     young_scans = 100
     #: A scan with fewer returns than this sees nothing to match (the hall's middle, beyond
@@ -172,6 +178,7 @@ class RobotScanMapper:
         self.mapper: Mapper | SlamMapper | None = None
         self.last_pose: Pose | None = None
         self._blind = 0
+        self._steady = 0
         #: The map is young (the compass holds the heading) until its front end's scan
         #: count reaches this.
         self._young_until = self.young_scans
@@ -200,10 +207,11 @@ class RobotScanMapper:
 
     def add(self, scan: Scan, pose: Pose) -> Pose:
         """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
-        if self.mapper is None and (
-            self.last_pose is None
-            or abs(relative(self.last_pose, pose)[2]) > math.radians(self.max_turn_deg)
-        ):
+        still = self.last_pose is not None and abs(
+            math.remainder(pose[2] - self.last_pose[2], math.tau)
+        ) <= math.radians(self.max_turn_deg)
+        self._steady = self._steady + 1 if still else 0
+        if self.mapper is None and self._steady < self.steady_scans:
             # The map starts only once the robot holds its heading: the first scan fixes
             # the map's frame, and one taken while turning (the pose lagging the body by up
             # to 16 degrees at the simulated mission's 50 deg/s) would tilt every wall after.
@@ -226,7 +234,7 @@ class RobotScanMapper:
         else:
             odometry = relative(self.last_pose, pose)
         self.last_pose = pose
-        turning = odometry is not None and abs(odometry[2]) > math.radians(self.max_turn_deg)
+        turning = self._steady < self.steady_scans
         front = self.mapper if isinstance(self.mapper, Mapper) else self.mapper.front
         scans = front.stats.scans
         if int(np.count_nonzero(scan.valid())) < self.blind_returns:
@@ -241,9 +249,12 @@ class RobotScanMapper:
                 self._young_until = scans + self.young_scans
             self._blind = 0
         front.matcher = self._young if scans < self._young_until else self._mapped
-        if odometry is not None:
-            # The guess's heading is the compass's, not the last match's plus the wheels'
-            # turn: the scan then refines it from where the compass holds it, and a match
-            # that went wrong is not carried on.
-            odometry = (*odometry[:2], math.remainder(pose[2] - front.pose[2], math.tau))
-        return self.mapper.add(scan, odometry, insert=not turning)
+        # The guess's heading is the compass's, not the last match's plus the wheels' turn:
+        # the scan then refines it from where the compass holds it, and a match that went
+        # wrong is not carried on. The odometry stays the wheels' and compass's own motion,
+        # which says whether the robot stands (given as the compass's heading less the
+        # last match's, it summed that difference while the robot stood, and a robot
+        # standing in a cluttered room left its hold after four scans and matched 0.6
+        # degrees off).
+        heading = None if odometry is None else pose[2]
+        return self.mapper.add(scan, odometry, insert=not turning, heading=heading)

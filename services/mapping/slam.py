@@ -175,11 +175,18 @@ class SlamMapper:
         that moved the robot."""
         return self.front.grid
 
-    def add(self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True) -> Pose:
+    def add(
+        self,
+        scan: Scan,
+        odometry: Pose | None = None,
+        *,
+        insert: bool = True,
+        heading: float | None = None,
+    ) -> Pose:
         """Map ``scan`` (``odometry``: the increment since the last scan; ``insert`` False:
         matched, not put into the map, as :meth:`Mapper.add`); the scan's optimised pose."""
         started = time.perf_counter()
-        front = self.front.add(scan, odometry, insert=insert)
+        front = self.front.add(scan, odometry, insert=insert, heading=heading)
         st = self.settings
         if odometry is not None and st.odometry_edges:
             corrected = self.front.wheels.correct(odometry)
