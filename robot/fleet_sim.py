@@ -34,14 +34,13 @@ from robot.sim.scenarios import scenario
 from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
-from services.mapping.mapper import Pose, compose, relative
+from services.mapping.mapper import Pose, compose, relative, transformed
 from services.mapping.merge import (
     OCCUPIED_PERCENT,
     RobotMap,
     decode_grid,
     merge,
     occupied_points,
-    transformed,
 )
 from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 

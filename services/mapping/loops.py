@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.mapping.grid import OccupancyGrid
-from services.mapping.mapper import Pose
+from services.mapping.mapper import Pose, transformed
 from services.mapping.matcher import MatchField, ScanMatcher
 
 Array = np.ndarray[Any, Any]
@@ -71,9 +71,8 @@ def share_inside(field: MatchField, pts: Array, guess: Pose) -> float:
     on ``field``."""
     if not len(pts):
         return 0.0
-    c, s = math.cos(guess[2]), math.sin(guess[2])
-    wx = c * pts[:, 0] - s * pts[:, 1] + guess[0] - field.origin[0]
-    wy = s * pts[:, 0] + c * pts[:, 1] + guess[1] - field.origin[1]
+    at = transformed(pts, guess)
+    wx, wy = at[:, 0] - field.origin[0], at[:, 1] - field.origin[1]
     rows, cols = field.pyramid[0].shape
     inside = (wx >= 0) & (wy >= 0) & (wx < cols * field.resolution)
     inside &= wy < rows * field.resolution

@@ -66,6 +66,15 @@ def wrap(angle: float) -> float:
     return math.atan2(math.sin(angle), math.cos(angle))
 
 
+def transformed(pts: Array, pose: Pose) -> Array:
+    """(N, 2) points of a frame at ``pose``, in the frame ``pose`` is given in."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    u, v = pts[:, 0], pts[:, 1]
+    out: Array = np.stack((c * u - s * v + x, s * u + c * v + y), axis=-1)
+    return out
+
+
 @dataclass
 class MapperStats:
     scans: int = 0
@@ -342,11 +351,5 @@ def insert_scan(
     grid: OccupancyGrid, pts: Array, ranges: Array, pose: Pose, sensor_offset: tuple[float, float]
 ) -> None:
     """Add base-frame points (and their ranges) to ``grid`` with the base at ``pose``."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    world = np.empty_like(pts)
-    world[:, 0] = c * pts[:, 0] - s * pts[:, 1] + x
-    world[:, 1] = s * pts[:, 0] + c * pts[:, 1] + y
-    ox, oy = sensor_offset
-    sensor = (x + c * ox - s * oy, y + s * ox + c * oy)
-    grid.update(sensor, world, ranges)
+    sensor = compose(pose, (*sensor_offset, 0.0))[:2]
+    grid.update(sensor, transformed(pts, pose), ranges)

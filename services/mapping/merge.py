@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from services.mapping.files import OCCUPIED_THRESH
-from services.mapping.mapper import Pose, compose
+from services.mapping.mapper import Pose, compose, transformed
 from services.mapping.matcher import MatchSettings, ScanMatcher
 
 Array = np.ndarray[Any, Any]
@@ -69,15 +69,6 @@ def _log_odds(cells: Array) -> Array:
     p = np.clip(cells.astype(np.float32) / 100.0, 0.02, 0.98)
     odds: Array = np.where(cells == UNKNOWN, 0.0, np.log(p / (1 - p))).astype(np.float32)
     return odds
-
-
-def transformed(pts: Array, pose: Pose) -> Array:
-    """(N, 2) points of a frame at ``pose``, in the frame ``pose`` is given in."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    u, v = pts[:, 0], pts[:, 1]
-    out: Array = np.stack((x + c * u - s * v, y + s * u + c * v), axis=-1)
-    return out
 
 
 def occupied_points(robot: RobotMap, threshold: int = OCCUPIED_PERCENT) -> Array:

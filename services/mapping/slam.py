@@ -176,13 +176,9 @@ class SlamMapper:
         return self.front.grid
 
     def add(
-        self,
-        scan: Scan,
-        odometry: Pose | None = None,
-        *,
-        insert: bool = True,
+        self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True,
         heading: float | None = None,
-    ) -> Pose:
+    ) -> Pose:  # fmt: skip
         """Map ``scan`` (``odometry``: the increment since the last scan; ``insert`` False:
         matched, not put into the map, as :meth:`Mapper.add`); the scan's optimised pose."""
         started = time.perf_counter()
@@ -377,11 +373,8 @@ class SlamMapper:
 
     def build_map(self) -> OccupancyGrid:
         """The whole map from every keyframe at its optimised pose (Eq. 1 in the update)."""
-        grid = (
-            OccupancyGrid(self.grid_settings)
-            if self.retired is None
-            else copy.deepcopy(self.retired)
-        )
+        retired = self.retired
+        grid = OccupancyGrid(self.grid_settings) if retired is None else copy.deepcopy(retired)
         with grid.deferred_filter():
             for k in range(self._kept_from, len(self.keyframe_points)):
                 pts, ranges = self._scan(k)
