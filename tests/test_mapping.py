@@ -270,3 +270,20 @@ def test_the_urg_map_takes_a_scan_only_once_the_heading_has_held_for_five_scans(
         ranges = SimScanner(world, at, 0.3, seed=k).scan_mm(0.0) / 1000.0
         urg.add(Scan(ranges, angles, 0.1 * k), (POSE[0], POSE[1], math.radians(guess)))
     assert mapped == [5, 6, 7, 15, 16, 17, 18]
+
+
+def test_the_damped_step_solves_what_numpy_solves() -> None:
+    """The matcher's 3 x 3 Levenberg-Marquardt step (Cramer's rule on Python floats) against
+    numpy's solver on the same damped system, for random symmetric positive systems."""
+    from services.mapping.matcher import _solve3
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        a = rng.normal(size=(3, 5)) * rng.uniform(0.1, 100.0, size=(3, 1))
+        h, g = a @ a.T, rng.normal(size=3)
+        damping = float(rng.choice([0.0, 1e-6, 1e-3, 1.0, 1e3]))
+        lhs = h + np.diag(damping * (np.diag(h) + 1e-9))
+        got = _solve3(h, g, damping)
+        assert got is not None
+        np.testing.assert_allclose(got, np.linalg.solve(lhs, g), rtol=1e-7, atol=1e-12)
+    assert _solve3(np.zeros((3, 3)), np.ones(3)) is None

@@ -95,12 +95,13 @@ def _sample(field: Array, uv: Array) -> tuple[Array, Array, Array]:
     ``uv[:, 0]`` is the column, ``uv[:, 1]`` the row coordinate, cell centres at integers.
     Points beyond the edge read the edge (the grid always extends past every mapped cell).
     """
-    rows, cols = field.shape
-    uv = np.minimum(np.maximum(uv, 0.0), (cols - 1.000001, rows - 1.000001))
+    cols = field.shape[1]
+    uv = np.maximum(uv, 0.0)
+    np.minimum(uv, _LAST[field.shape], out=uv)
     cell = uv.astype(np.intp)
     frac = uv - cell
     fu, fv = frac[:, 0], frac[:, 1]
-    corners = np.take(field, (cell[:, 1] * cols + cell[:, 0])[:, None] + (0, 1, cols, cols + 1))
+    corners = field.take((cell[:, 1] * cols + cell[:, 0])[:, None] + _CORNERS[cols])
     m00, m01, m10, m11 = corners.T
     d_top = m01 - m00
     d_bottom = m11 - m10
@@ -144,6 +145,32 @@ class _Taps(dict[int, Array]):
 
 
 _TAPS = _Taps()
+
+
+class _Corners(dict[int, Array]):
+    """Flat offsets of a cell's four bilinear corners in a grid ``cols`` wide (cached)."""
+
+    def __missing__(self, cols: int) -> Array:
+        offsets: Array = np.array((0, 1, cols, cols + 1), dtype=np.intp)
+        self[cols] = offsets
+        return offsets
+
+
+_CORNERS = _Corners()
+
+
+class _Last(dict[tuple[int, int], Array]):
+    """The last coordinates (column, row) a bilinear lookup may start from in a grid of a
+    shape, just inside its last cell (cached)."""
+
+    def __missing__(self, shape: tuple[int, int]) -> Array:
+        rows, cols = shape
+        last: Array = np.array((cols - 1.000001, rows - 1.000001))
+        self[shape] = last
+        return last
+
+
+_LAST = _Last()
 #: Catmull-Rom as a matrix: weights of the taps at -1, 0, 1, 2 are [1, t, t^2, t^3] @ _CR.
 _CR = 0.5 * np.array(
     [[0.0, 2.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [2.0, -5.0, 4.0, -1.0], [-1.0, 3.0, -3.0, 1.0]]
@@ -160,15 +187,18 @@ def _catmull_rom(t: Array) -> tuple[Array, Array]:
     return weights, derivatives
 
 
-def _solve3(h: Array, g: Array) -> tuple[float, float, float] | None:
-    """Solve the 3 x 3 symmetric system ``h x = g`` (Cramer's rule; numpy's solve costs
-    more in call overhead than the arithmetic); None when singular."""
-    a, b, c = h[0, 0], h[0, 1], h[0, 2]
-    d, e, f = h[1, 1], h[1, 2], h[2, 2]
+def _solve3(h: Array, g: Array, damping: float = 0.0) -> tuple[float, float, float] | None:
+    """Solve the 3 x 3 symmetric system ``h x = g`` with Levenberg-Marquardt's ``damping``
+    added to the diagonal (Cramer's rule, on Python floats: numpy's solve, and numpy's
+    scalars, cost more in call overhead than the arithmetic); None when singular."""
+    (a, b, c), (_, d, e), (_, _, f) = h.tolist()
+    a += damping * (a + 1e-9)
+    d += damping * (d + 1e-9)
+    f += damping * (f + 1e-9)
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     if not math.isfinite(det) or abs(det) < 1e-300:
         return None
-    g0, g1, g2 = g[0], g[1], g[2]
+    g0, g1, g2 = g.tolist()
     x0 = (g0 * (d * f - e * e) - b * (g1 * f - e * g2) + c * (g1 * e - d * g2)) / det
     x1 = (a * (g1 * f - e * g2) - g0 * (b * f - e * c) + c * (b * g2 - g1 * c)) / det
     x2 = (a * (d * g2 - g1 * e) - b * (b * g2 - g1 * c) + g0 * (b * e - d * c)) / det
@@ -284,9 +314,7 @@ class ScanMatcher:
                         h[_DIAG] += w
                         g += w * np.array([prior_x - x, prior_y - y, dth_prior])
                     hessian = h
-                lhs = h.copy()
-                lhs[_DIAG] += damping * (lhs[_DIAG] + 1e-9)
-                solved = _solve3(lhs, g)
+                solved = _solve3(h, g, damping)
                 if solved is None:
                     break
                 sx, sy, sth = solved
