@@ -35,13 +35,7 @@ from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
 from services.mapping.mapper import Pose, compose, relative, transformed
-from services.mapping.merge import (
-    OCCUPIED_PERCENT,
-    RobotMap,
-    decode_grid,
-    merge,
-    occupied_points,
-)
+from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, decode_grid, merge, occupied_points
 from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 
 SITE = "sim"

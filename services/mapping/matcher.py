@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 from typing import Any, Protocol
 
 import numpy as np
@@ -97,11 +98,11 @@ def _sample(field: Array, uv: Array) -> tuple[Array, Array, Array]:
     """
     cols = field.shape[1]
     uv = np.maximum(uv, 0.0)
-    np.minimum(uv, _LAST[field.shape], out=uv)
+    np.minimum(uv, _last(field.shape), out=uv)
     cell = uv.astype(np.intp)
     frac = uv - cell
     fu, fv = frac[:, 0], frac[:, 1]
-    corners = field.take((cell[:, 1] * cols + cell[:, 0])[:, None] + _CORNERS[cols])
+    corners = field.take((cell[:, 1] * cols + cell[:, 0])[:, None] + _corners(cols))
     m00, m01, m10, m11 = corners.T
     d_top = m01 - m00
     d_bottom = m11 - m10
@@ -127,7 +128,7 @@ def _sample_bicubic(field: Array, uv: Array) -> tuple[Array, Array, Array]:
     wu, du_w = _catmull_rom(frac[:, 0])
     wv, dv_w = _catmull_rom(frac[:, 1])
     base = (cell[:, 1] - 1) * cols + (cell[:, 0] - 1)
-    patch = np.take(field, base[:, None] + _TAPS[cols])  # (N, 16): rows of 4 columns
+    patch = np.take(field, base[:, None] + _taps(cols))  # (N, 16): rows of 4 columns
     n = len(base)
     value = np.einsum("ij,ij->i", patch, (wv[:, :, None] * wu[:, None, :]).reshape(n, 16))
     du = np.einsum("ij,ij->i", patch, (wv[:, :, None] * du_w[:, None, :]).reshape(n, 16))
@@ -135,42 +136,27 @@ def _sample_bicubic(field: Array, uv: Array) -> tuple[Array, Array, Array]:
     return value, du, dv
 
 
-class _Taps(dict[int, Array]):
-    """Flat offsets of a 4 x 4 patch in a grid ``cols`` wide (cached per width)."""
-
-    def __missing__(self, cols: int) -> Array:
-        offsets: Array = (np.arange(4)[:, None] * cols + np.arange(4)[None, :]).ravel()
-        self[cols] = offsets
-        return offsets
+@cache
+def _taps(cols: int) -> Array:
+    """Flat offsets of a 4 x 4 patch in a grid ``cols`` wide."""
+    offsets: Array = (np.arange(4)[:, None] * cols + np.arange(4)[None, :]).ravel()
+    return offsets
 
 
-_TAPS = _Taps()
+@cache
+def _corners(cols: int) -> Array:
+    """Flat offsets of a cell's four bilinear corners in a grid ``cols`` wide."""
+    return np.array((0, 1, cols, cols + 1), dtype=np.intp)
 
 
-class _Corners(dict[int, Array]):
-    """Flat offsets of a cell's four bilinear corners in a grid ``cols`` wide (cached)."""
-
-    def __missing__(self, cols: int) -> Array:
-        offsets: Array = np.array((0, 1, cols, cols + 1), dtype=np.intp)
-        self[cols] = offsets
-        return offsets
-
-
-_CORNERS = _Corners()
+@cache
+def _last(shape: tuple[int, int]) -> Array:
+    """The last coordinates (column, row) a bilinear lookup may start from in a grid of
+    ``shape``, just inside its last cell."""
+    rows, cols = shape
+    return np.array((cols - 1.000001, rows - 1.000001))
 
 
-class _Last(dict[tuple[int, int], Array]):
-    """The last coordinates (column, row) a bilinear lookup may start from in a grid of a
-    shape, just inside its last cell (cached)."""
-
-    def __missing__(self, shape: tuple[int, int]) -> Array:
-        rows, cols = shape
-        last: Array = np.array((cols - 1.000001, rows - 1.000001))
-        self[shape] = last
-        return last
-
-
-_LAST = _Last()
 #: Catmull-Rom as a matrix: weights of the taps at -1, 0, 1, 2 are [1, t, t^2, t^3] @ _CR.
 _CR = 0.5 * np.array(
     [[0.0, 2.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [2.0, -5.0, 4.0, -1.0], [-1.0, 3.0, -3.0, 1.0]]
