@@ -14,7 +14,7 @@ from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel, lateral_inhibition
 from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
-from services.mapping.mapper import Mapper, Scan, compose, insert_scan, relative
+from services.mapping.mapper import Mapper, Pose, Scan, compose, insert_scan, relative
 
 #: The real recordings carried with the project (tests/data/README.md: origins, licences).
 DATA = Path(__file__).resolve().parent / "data"
@@ -270,6 +270,60 @@ def test_the_urg_map_takes_a_scan_only_once_the_heading_has_held_for_five_scans(
         ranges = SimScanner(world, at, 0.3, seed=k).scan_mm(0.0) / 1000.0
         urg.add(Scan(ranges, angles, 0.1 * k), (POSE[0], POSE[1], math.radians(guess)))
     assert mapped == [5, 6, 7, 15, 16, 17, 18]
+
+
+def test_a_driving_urg_maps_a_scan_at_least_every_two_seconds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Driving straight, a tick of one wheel swings the fused heading by 3.9 degrees for a
+    scan every fourth scan, so five steady scans never come; after ``max_unmapped_scans``
+    kept out (and 0.2 m driven), the next scan whose own turn is under the limit goes in
+    (never a swung one), and the walls coming into view are mapped. Without the rule,
+    nothing after the start. A long turn on the spot still waits for five steady scans."""
+    from services.mapping.onboard import RobotScanMapper
+
+    world, angles = scenario("room").world, urg_angles()
+
+    def run(poses: list[Pose], guesses: list[float], unmapped: int) -> list[int]:
+        mapped: list[int] = []
+        current = [0]
+        insert = Mapper.insert
+
+        def spy(self: Mapper, *args: object, **kwargs: object) -> None:
+            mapped.append(current[0])
+            insert(self, *args, **kwargs)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(Mapper, "insert", spy)
+        monkeypatch.setattr(RobotScanMapper, "max_unmapped_scans", unmapped)
+        urg = RobotScanMapper()
+        for k, (at, guess) in enumerate(zip(poses, guesses, strict=True)):
+            current[0] = k
+            ranges = SimScanner(world, at, 0.3, seed=k).scan_mm(0.0) / 1000.0
+            urg.add(Scan(ranges, angles, 0.1 * k), (at[0], at[1], math.radians(guess)))
+        monkeypatch.setattr(Mapper, "insert", insert)
+        return mapped
+
+    assert RobotScanMapper.max_unmapped_scans == 20
+    drive = [(POSE[0] - 1.0 + 0.02 * k, POSE[1], 0.0) for k in range(70)]
+    swings = [3.9 if k >= 6 and k % 4 == 0 else 0.0 for k in range(70)]
+    mapped = run(drive, swings, 20)
+    assert mapped[:3] == [5, 6, 7]  # five steady scans start the map; scan 8 swings
+    driving = [k for k in mapped if k > 8]
+    assert len(driving) >= 2, mapped
+    assert all(k % 4 not in (0, 1) for k in driving)  # neither a swung scan nor the one after
+    # 20 kept out, then the next still scan: at most three more (a swing and its return).
+    assert np.diff([7, *driving]).max() <= 20 + 4, mapped
+    assert [k for k in run(drive, swings, 10_000) if k > 8] == []
+
+    # On the spot: 30 scans turning 5 degrees a scan, then the compass creeping 0.5 a scan.
+    turn = [0.0] * 8 + [5.0 * k for k in range(1, 31)] + [150.0 + 0.5 * k for k in range(1, 5)]
+    turn += [152.0] * 8
+    body = [min(t, 150.0) for t in turn]
+    spot = [(POSE[0], POSE[1], math.radians(b)) for b in body]
+    after = [k for k in run(spot, turn, 20) if k > 8]
+    assert after[:1] == [42], after  # the fifth still scan (the creep's are under 0.75)
+    monkeypatch.setattr(RobotScanMapper, "unmapped_drive_m", 0.0)
+    assert [k for k in run(spot, turn, 20) if k > 8][:1] == [38]  # counting scans alone
 
 
 def test_the_damped_step_solves_what_numpy_solves() -> None:

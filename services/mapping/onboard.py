@@ -162,6 +162,17 @@ class RobotScanMapper:
     #: a few tenths of a second, and a scan seen then, taken as still, laid its walls that
     #: far round (docs/mapping.md).
     steady_scans = 5
+    #: Most scans in a row kept out of the map while the robot drives (2 s, and at least
+    #: ``unmapped_drive_m`` driven). Driving straight, one encoder tick swings the odometry
+    #: + compass heading by up to 3.9 degrees for a scan, which breaks the steady run: in
+    #: the simulated hall's fourth strip (seed 3) one scan in 200 went into the map over
+    #: the last 2.5 m to the north wall, the walls coming into view were never mapped, the
+    #: scans stopped fitting the map (its score under the true pose fell from 0.2 to 0.01)
+    #: and the match swung 13 degrees. Past both, a scan whose own turn is under
+    #: ``max_turn_deg`` goes in. Not after a turn on the spot: there the steady run waits
+    #: out the compass.
+    max_unmapped_scans = 20
+    unmapped_drive_m = 0.2
     #: Scans (10 s) the map is young for: matched with the compass holding the heading.
     young_scans = 100
     #: A scan with fewer returns than this sees nothing to match (the hall's middle, beyond
@@ -179,6 +190,8 @@ class RobotScanMapper:
         self.last_pose: Pose | None = None
         self._blind = 0
         self._steady = 0
+        self._unmapped = 0
+        self._unmapped_m = 0.0
         #: The map is young (the compass holds the heading) until its front end's scan
         #: count reaches this.
         self._young_until = self.young_scans
@@ -235,6 +248,18 @@ class RobotScanMapper:
             odometry = relative(self.last_pose, pose)
         self.last_pose = pose
         turning = self._steady < self.steady_scans
+        if odometry is not None:
+            self._unmapped_m += math.hypot(odometry[0], odometry[1])
+        if (
+            turning
+            and still
+            and self._unmapped >= self.max_unmapped_scans
+            and self._unmapped_m >= self.unmapped_drive_m
+        ):
+            turning = False
+        self._unmapped = self._unmapped + 1 if turning else 0
+        if not turning:
+            self._unmapped_m = 0.0
         front = self.mapper if isinstance(self.mapper, Mapper) else self.mapper.front
         scans = front.stats.scans
         if int(np.count_nonzero(scan.valid())) < self.blind_returns:
