@@ -1,7 +1,9 @@
 """Loop closure: whether a keyframe's scan is a place an earlier submap has mapped, and where.
 
-A finished submap keeps only its matching pyramid (:class:`FrozenField`). A scan is searched
-against it only if half of it falls on that field at the estimate (:func:`share_inside`).
+A finished submap keeps only its matching pyramid (:class:`FrozenField`). The candidates
+for a keyframe are the nearest finished submaps it came back to (:func:`nearest_submaps`),
+and a scan is searched against one only if half of it falls on that field at the estimate
+(:func:`share_inside`).
 :class:`LoopSearch` first refines from the estimate: most revisits are small corrections,
 because the front end has matched the old map already. When that does not fit, it runs a
 correlative search, as Karto and Cartographer verify closures: every heading in the window,
@@ -64,6 +66,27 @@ class Submap:
     anchor: int  # the keyframe whose frame the grid is in
     grid: OccupancyGrid | FrozenField
     keyframes: list[int] = field(default_factory=list)
+
+
+def nearest_submaps(
+    submaps: list[Submap], poses: list[Pose], k: int, *, full: int, radius_m: float, count: int
+) -> list[Submap]:
+    """The loop candidates for keyframe ``k`` (``poses``: every keyframe's, optimised): up to
+    ``count`` finished submaps (``full`` keyframes) with a keyframe within ``radius_m`` of
+    it, nearest first. Not the two newest (still growing), nor one whose last keyframe is
+    fewer than ``full`` back: that is the robot's recent past, which the front end's edges
+    already hold."""
+    here = poses[k]
+    found: list[tuple[float, Submap]] = []
+    for submap in submaps[:-2]:
+        if len(submap.keyframes) < full or k - submap.keyframes[-1] < full:
+            continue
+        xy = np.array([poses[j][:2] for j in submap.keyframes])
+        near = float(np.min(np.hypot(xy[:, 0] - here[0], xy[:, 1] - here[1])))
+        if near <= radius_m:
+            found.append((near, submap))
+    found.sort(key=lambda c: c[0])
+    return [submap for _, submap in found[:count]]
 
 
 def share_inside(field: MatchField, pts: Array, guess: Pose) -> float:

@@ -28,7 +28,7 @@ import numpy as np
 
 from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.loops import FrozenField, LoopSearch, Submap, share_inside
+from services.mapping.loops import FrozenField, LoopSearch, Submap, nearest_submaps, share_inside
 from services.mapping.mapper import Mapper, Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
 from services.mapping.wheels import WheelSettings
@@ -176,9 +176,13 @@ class SlamMapper:
         return self.front.grid
 
     def add(
-        self, scan: Scan, odometry: Pose | None = None, *, insert: bool = True,
+        self,
+        scan: Scan,
+        odometry: Pose | None = None,
+        *,
+        insert: bool = True,
         heading: float | None = None,
-    ) -> Pose:  # fmt: skip
+    ) -> Pose:
         """Map ``scan`` (``odometry``: the increment since the last scan; ``insert`` False:
         matched, not put into the map, as :meth:`Mapper.add`); the scan's optimised pose."""
         started = time.perf_counter()
@@ -293,19 +297,16 @@ class SlamMapper:
         pts, _ = self._scan(k)
         if len(pts) < 20:
             return
-        candidates = []
-        for submap in self.submaps[:-2]:
-            if len(submap.keyframes) < st.submap_keyframes:
-                continue
-            if k - submap.keyframes[-1] < st.submap_keyframes:
-                continue  # still the robot's recent past: the front end's edges cover it
-            xy = np.array([self.estimates[j][:2] for j in submap.keyframes])
-            near = float(np.min(np.hypot(xy[:, 0] - here[0], xy[:, 1] - here[1])))
-            if near <= st.loop_radius_m:
-                candidates.append((near, submap))
-        candidates.sort(key=lambda c: c[0])
         added = False
-        for _, submap in candidates[: st.loop_candidates]:
+        near = nearest_submaps(
+            self.submaps,
+            self.estimates,
+            k,
+            full=st.submap_keyframes,
+            radius_m=st.loop_radius_m,
+            count=st.loop_candidates,
+        )
+        for submap in near:
             anchor = self.estimates[submap.anchor]
             guess = relative(anchor, here)
             if share_inside(submap.grid, pts, guess) < st.loop_min_inside:
