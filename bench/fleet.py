@@ -8,6 +8,7 @@ carry the time of the reading) and a viewer built on Foxglove's own client libra
 base station's WebSocket for S seconds: the latency from each robot's reading to the viewer.
 
     python bench/fleet.py            # five robots, the short pattern (about 60 s)
+    python bench/fleet.py --seeds 4  # seeds 0-3 (other starts), and a table across them
     python bench/fleet.py --robots 3 --full
     python bench/fleet.py --latency 60   # real time: about 4 minutes
 """
@@ -37,10 +38,28 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--robots", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, default=0, metavar="N",
+                        help="run seeds 0 .. N-1 (other starts) and compare them")  # fmt: skip
     parser.add_argument("--full", action="store_true", help="the full sweep pattern")
     parser.add_argument("--latency", type=float, default=0.0, metavar="S",
                         help="real-time robots, a viewer on the base station for S seconds")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.seeds and args.latency:
+        parser.error("--latency measures one run: give --seed, not --seeds")
+    runs = [one(args, seed) for seed in (range(args.seeds) if args.seeds else [args.seed])]
+    if len(runs) > 1:
+        print(f"{'seed':>4} {'site map %':>10} {'at true starts %':>16} {'worst registered m':>18}")
+        for seed, s in enumerate(runs):
+            site = s.get("site_map", {})
+            worst = max((a["registered_m_deg"][0] for a in s["alignment"].values()), default=0.0)
+            print(f"{seed:4} {100 * site.get('within_6_cm_of_a_wall', 0):10.1f} "
+                  f"{100 * site.get('at_true_starts_within_6_cm', 0):16.1f} {worst:18.3f}")  # fmt: skip
+        print(json.dumps({"seeds": runs}))
+    return 0
+
+
+def one(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    """One fleet run at ``seed``: prints its figures, returns its summary."""
     viewer: list[subprocess.Popen[str]] = []
 
     def watch(station: BaseStation) -> None:
@@ -51,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         viewer.append(subprocess.Popen(command, cwd=NODE_DIR, stdout=subprocess.PIPE, text=True))
 
     with tempfile.TemporaryDirectory() as out:
-        s = run_fleet(load_config(None), args.robots, out_dir=Path(out), seed=args.seed,
+        s = run_fleet(load_config(None), args.robots, out_dir=Path(out), seed=seed,
                       short=not args.full, realtime=args.latency > 0,
                       on_station=watch if args.latency > 0 else None)  # fmt: skip
     if viewer:
@@ -59,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         s["viewer_latency_ms"] = seen["latency"]
         s["viewer_topics"] = len(seen["topics"])
     site = s.get("site_map", {})
-    print(f"{args.robots} robots, {s['wall_time_s']} s wall; site map: "
+    print(f"{args.robots} robots, seed {seed}, {s['wall_time_s']} s wall; site map: "
           f"{site.get('occupied_cells', 0)} occupied cells, "
           f"{100 * site.get('within_6_cm_of_a_wall', 0):.1f} % within 6 cm of a true wall "
           f"({100 * site.get('at_true_starts_within_6_cm', 0):.1f} % with the maps at their "
@@ -79,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"viewer latency over {lat['count']} messages on {s['viewer_topics']} topics: "
               f"median {lat['p50Ms']} ms, p95 {lat['p95Ms']} ms, max {lat['maxMs']} ms")  # fmt: skip
     print(json.dumps(s))
-    return 0
+    return s
 
 
 if __name__ == "__main__":
