@@ -49,8 +49,12 @@ from services.mapping.mapper import Mapper  # noqa: E402
 
 DATA = ROOT / "tests" / "data"
 #: Relation stamps match a scan within this (s): fr079's stamps are exact, Intel's have
-#: fewer digits (tests/data/README.md).
+#: fewer digits (tests/data/README.md). But Intel's merged log does not order its scans
+#: physically at that scale (consecutive scans 2-6 ms apart lie 15 cm apart, median, on the
+#: graph's path), so a relation matched within 6 ms may be scored against a neighbour of
+#: the scan it names: each run also reports the relations whose stamps match exactly.
 TOLERANCE_S = {"fr079": 1e-4, "intel": 0.006}
+EXACT_S = 1e-4
 #: Published on the same metric: (translation m, +- std, rotation deg, +- std).
 REFERENCES = {
     "fr079": {
@@ -116,6 +120,7 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
         (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(mapped.grid(), path_xy))
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
+    exact = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=EXACT_S)
 
     def errors(e: Errors) -> dict[str, Any]:
         return {"relations": e.relations, "trans_m": e.trans_m, "rot_deg": e.rot_deg,
@@ -129,6 +134,7 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         "all": errors(result.all),
         "local": errors(result.local),
         "revisit": errors(result.revisit),
+        "exact_stamps": {"all": errors(exact.all), "revisit": errors(exact.revisit)},
         **extra,
     }
 
@@ -219,6 +225,12 @@ def table(results: list[dict[str, Any]]) -> str:
             f" {r['local']['trans_m'][0]:8.4f} {r['ms_median']:6.2f} {r['ms_p99']:6.1f}"
             f" {r['wall_s']:6.0f} {r['peak_rss_mb']:6.0f}"
         )
+    for r in results:
+        e = r["exact_stamps"]["all"]
+        if TOLERANCE_S[r["log"]] > EXACT_S and e["relations"]:
+            lines.append(f"{r['log']:6} {r['mode']:11} {r['mapper']:8} {e['relations']:5d}"
+                         f" {e['trans_m'][0]:7.4f} +- {e['trans_m'][1]:6.4f} {e['rot_deg'][0]:6.3f}"
+                         f" +- {e['rot_deg'][1]:6.3f} (relations whose stamps match exactly)")  # fmt: skip
     for log in sorted({r["log"] for r in results}):
         for name, (t, ts, rot, rs) in REFERENCES[log].items():
             lines.append(f"{log:6} {'published':11} {name}: {t:.4f} +- {ts:.4f} m, "
