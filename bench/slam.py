@@ -50,9 +50,9 @@ from services.mapping.mapper import Mapper  # noqa: E402
 DATA = ROOT / "tests" / "data"
 #: Relation stamps match a scan within this (s): fr079's stamps are exact, Intel's have
 #: fewer digits (tests/data/README.md). But Intel's merged log does not order its scans
-#: physically at that scale (consecutive scans 2-6 ms apart lie 15 cm apart, median, on the
-#: graph's path), so a relation matched within 6 ms may be scored against a neighbour of
-#: the scan it names: each run also reports the relations whose stamps match exactly.
+#: physically at that scale (its raw odometry moves 3.3 cm, median, between consecutive
+#: scans 2-6 ms apart), so a relation matched within 6 ms may be scored against a neighbour
+#: of the scan it names: each run also reports the relations whose stamps match exactly.
 TOLERANCE_S = {"fr079": 1e-4, "intel": 0.006}
 EXACT_S = 1e-4
 #: Published on the same metric: (translation m, +- std, rotation deg, +- std).
