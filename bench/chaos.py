@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.slam import DATA, TOLERANCE_S, map_scans  # noqa: E402
+from bench.slam import DATA, map_scans, stamp_tolerances  # noqa: E402
 from services.mapping.benchmark import read_relations, score  # noqa: E402
 from services.mapping.logs import detect, read_log  # noqa: E402
 
@@ -51,7 +51,8 @@ def run(job: tuple[str, str, str, tuple[float, float]]) -> dict[str, Any]:
                        mapper=mapper, start=(dx, dy, 0.0))  # fmt: skip
     trajectory = mapped.trajectory
     relations = read_relations(DATA / f"{log}.relations")
-    result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
+    tolerance = stamp_tolerances(log, path, trajectory[:, 0])
+    result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     return {"log": log, "mode": mode, "mapper": mapper, "shift_m": [dx, dy],
             "trajectory": trajectory, "trans_m": result.all.trans_m[0],
             "rot_deg": result.all.rot_deg[0]}  # fmt: skip

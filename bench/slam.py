@@ -27,7 +27,9 @@ left out with the reason.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
+import math
 import multiprocessing
 import resource
 import sys
@@ -48,13 +50,36 @@ from services.mapping.logs import LoggedScan, detect, read_log  # noqa: E402
 from services.mapping.mapper import Mapper  # noqa: E402
 
 DATA = ROOT / "tests" / "data"
-#: Relation stamps match a scan within this (s): fr079's stamps are exact, Intel's have
-#: fewer digits (tests/data/README.md). But Intel's merged log does not order its scans
-#: physically at that scale (its raw odometry moves 3.3 cm, median, between consecutive
-#: scans 2-6 ms apart), so a relation matched within 6 ms may be scored against a neighbour
-#: of the scan it names: each run also reports the relations whose stamps match exactly.
-TOLERANCE_S = {"fr079": 1e-4, "intel": 0.006}
+Array = np.ndarray[Any, Any]
+#: A relation's stamp matches a scan within the precision of the scan's stamp (s): fr079's
+#: are exact. Intel's merged log carries two kinds (tests/data/README.md): the flirtlib
+#: scans' ipc stamps, to the microsecond, and the keyframes' (host ``keyframe``), rebuilt
+#: from the corrected log's logger stamps of six significant digits (10 ms past 1,000 s).
+#: Each is matched within half its last digit, and 0.1 ms: 436 of Intel's relations (the
+#: data README counts 437). A flat 6 ms took 661: its stamps do not order the scans at that
+#: scale (the log's own odometry moves 3.3 cm between scans 2-6 ms apart), and a relation
+#: was scored against a neighbour of the scan it names. Each run also reports the relations
+#: whose stamps match exactly.
 EXACT_S = 1e-4
+
+
+def stamp_tolerances(log: str, path: Path, times: Array) -> float | Array:
+    """Per scan of ``times`` (its stamps, s), how far a relation's stamp may be from it."""
+    if log != "intel":
+        return EXACT_S
+    coarse: dict[float, float] = {}
+    with gzip.open(path, "rt") as lines:
+        for line in lines:
+            t = line.split()
+            if t[:1] != ["FLASER"] or len(t) < int(t[1]) + 11 or t[int(t[1]) + 9] != "keyframe":
+                continue
+            n = int(t[1])
+            logger = abs(float(t[n + 10]))
+            digit = 10.0 ** (math.floor(math.log10(logger)) - 5) if logger > 0 else 0.0
+            coarse[float(t[n + 8])] = 0.5 * digit + EXACT_S
+    return np.array([coarse.get(float(x), EXACT_S) for x in times])
+
+
 #: Published on the same metric: (translation m, +- std, rotation deg, +- std).
 REFERENCES = {
     "fr079": {
@@ -119,7 +144,8 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         pictures.mkdir(parents=True, exist_ok=True)
         path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
         (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(mapped.grid(), path_xy))
-    result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=TOLERANCE_S[log])
+    tolerance = stamp_tolerances(log, path, trajectory[:, 0])
+    result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     exact = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=EXACT_S)
 
     def errors(e: Errors) -> dict[str, Any]:
@@ -227,7 +253,7 @@ def table(results: list[dict[str, Any]]) -> str:
         )
     for r in results:
         e = r["exact_stamps"]["all"]
-        if TOLERANCE_S[r["log"]] > EXACT_S and e["relations"]:
+        if e["relations"] != r["all"]["relations"]:
             lines.append(f"{r['log']:6} {r['mode']:11} {r['mapper']:8} {e['relations']:5d}"
                          f" {e['trans_m'][0]:7.4f} +- {e['trans_m'][1]:6.4f} {e['rot_deg'][0]:6.3f}"
                          f" +- {e['rot_deg'][1]:6.3f} (relations whose stamps match exactly)")  # fmt: skip

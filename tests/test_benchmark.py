@@ -83,6 +83,22 @@ def test_stamps_match_the_nearest_pose_within_the_tolerance_only() -> None:
     assert score(times, truth, relations, tolerance_s=1e-5).unmatched == 1
 
 
+def test_a_coarse_stamp_matches_within_its_own_tolerance_where_a_precise_one_does_not() -> None:
+    """Intel's keyframes carry stamps rounded to 10 ms beside scans stamped to the
+    microsecond: a relation 3 ms from a coarse stamp and 1 ms from a precise one is the
+    coarse one's (the precise one would have matched to 0.1 ms)."""
+    times, truth = square()
+    times = times.copy()
+    times[2] = times[1] + 0.004  # a precise scan 4 ms after the coarse-stamped scan 1
+    tolerance = np.full(len(times), 1e-4)
+    tolerance[1] = 0.005
+    relations = [Relation(times[0], times[1] + 0.003, relative(tuple(truth[0]), tuple(truth[1])))]
+    matched = score(times, truth, relations, tolerance_s=tolerance)
+    assert matched.all.relations == 1 and matched.all.trans_m[0] < 1e-9
+    assert score(times, truth, relations, tolerance_s=0.005).all.trans_m[0] > 0.1  # scan 2's
+    assert score(times, truth, relations).unmatched == 1
+
+
 def test_the_real_relation_files_read_and_bad_lines_are_named(tmp_path: Path) -> None:
     assert len(read_relations(DATA / "fr079.relations")) == 1685
     bad = tmp_path / "bad.relations"

@@ -3,8 +3,9 @@ SLAM algorithms").
 
 A ``.relations`` file lists manually verified relative poses: ``t1 t2 x y z roll pitch yaw``,
 the pose at time ``t2`` in the frame of the pose at ``t1`` (seconds, metres, radians). For
-every relation whose two stamps both match a pose of the estimated trajectory (nearest pose
-within ``tolerance_s``; nothing interpolated) the error is ``e = relation^-1 (+) estimate``;
+every relation whose two stamps both match a pose of the estimated trajectory (the nearest
+pose within ``tolerance_s``, which may be given per pose: a log whose stamps differ in
+precision; nothing interpolated) the error is ``e = relation^-1 (+) estimate``;
 the metric is the mean and standard deviation of |e_xy| (m) and |e_theta| (deg), and of
 their squares, over all matched relations. Relations joining poses more than
 ``REVISIT_S`` apart are places seen again after a loop (the "revisit" subset); the rest
@@ -91,22 +92,32 @@ class Score:
 
 
 def score(
-    times_s: Array, poses: Array, relations: list[Relation], *, tolerance_s: float = 1e-4
+    times_s: Array,
+    poses: Array,
+    relations: list[Relation],
+    *,
+    tolerance_s: float | Array = 1e-4,
 ) -> Score:
-    """The metric for a trajectory (``times_s`` (N,), ``poses`` (N, 3) x, y, yaw)."""
+    """The metric for a trajectory (``times_s`` (N,), ``poses`` (N, 3) x, y, yaw;
+    ``tolerance_s``: one for every pose, or (N,), each pose's own)."""
     times = np.asarray(times_s, dtype=np.float64)
     order = np.argsort(times, kind="stable")
     sorted_t = times[order]
+    tolerance = np.broadcast_to(np.asarray(tolerance_s, dtype=np.float64), times.shape)[order]
+    widest = float(tolerance.max(initial=0.0))
     trans, rot, revisit = [], [], []
     unmatched = 0
 
     def find(t: float) -> int | None:
-        i = int(np.searchsorted(sorted_t, t))
-        near = [j for j in (i - 1, i) if 0 <= j < len(sorted_t)]
-        best = min(near, key=lambda j: abs(sorted_t[j] - t), default=None)
-        if best is None or abs(sorted_t[best] - t) > tolerance_s:
+        # The nearest pose whose own tolerance reaches t (a coarse stamp can be the match
+        # where a precise one beside it is not).
+        lo = int(np.searchsorted(sorted_t, t - widest, side="left"))
+        hi = int(np.searchsorted(sorted_t, t + widest, side="right"))
+        off = np.abs(sorted_t[lo:hi] - t)
+        ok = np.nonzero(off <= tolerance[lo:hi])[0]
+        if not len(ok):
             return None
-        return int(order[best])
+        return int(order[lo + ok[np.argmin(off[ok])]])
 
     for r in relations:
         a, b = find(r.t1), find(r.t2)
