@@ -82,3 +82,21 @@ def test_a_site_field_is_free_beyond_its_walls_up_to_its_edge() -> None:
     assert finest.shape == (48, 64)
     assert finest[20, 30] == pytest.approx(1.0)
     assert float(finest[45:, :].max()) < 1e-3 and float(finest[:, 61:].max()) < 1e-3
+
+
+def test_where_the_maps_say_nothing_the_configured_start_decides() -> None:
+    """Two maps of a plain corridor say where the robot is across it, not along it. From a
+    guess 0.3 m along it (where a run-away chain of matches leaves a robot), the match
+    snaps across the corridor and stays decimetres off along it; with the configured start
+    it also comes back along it."""
+    west, east = corridor_map("west"), corridor_map("east")
+    for m in (west, east):  # no recess, no pillars: nothing fixes x
+        m.cells[m.cells == 100] = 0
+        m.cells[_c(0.4), :] = np.where(m.cells[_c(0.4) + 1, :] == 0, 100, UNKNOWN)
+        m.cells[_c(4.4) - 1, :] = np.where(m.cells[_c(0.4) + 1, :] == 0, 100, UNKNOWN)
+    guess = (0.3, -0.05, 0.0)
+    alone, _ = register(east, west, guess)
+    started, score = register(east, west, guess, start=(0.0, 0.0, 0.0))
+    assert abs(alone[1]) < 0.01 and abs(started[1]) < 0.01  # across: the walls
+    assert abs(alone[0]) > 0.1, alone  # along: only the walls' ends, and not to the truth
+    assert abs(started[0]) < 0.05 and score > 0.9, (started, score)

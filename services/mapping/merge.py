@@ -148,6 +148,7 @@ def register(
     *,
     search_deg: float = 0.0,
     heading_sigma_deg: float = 0.5,
+    start: Pose | None = None,
 ) -> tuple[Pose, float]:
     """``robot``'s placement in the site frame, refined from ``guess`` by matching its
     occupied cells to the walls of ``others`` (the site map without it, unrotated); with the
@@ -158,7 +159,10 @@ def register(
     Two robots see a pillar from its two sides, each face in the other's unknown, and the
     field would pull each face onto the other (five robots: 15-20 cm off across the hall).
     The robot's frame is the compass's: its heading is held to the guess's within about
-    ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander."""
+    ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander. With
+    ``start`` (where the robot was configured to start, a user's measurement), the position
+    is pulled toward it by :data:`START_WEIGHT`: where the maps say little (east-west between
+    two strips of the hall), the measurement decides."""
     pts = occupied_points(robot, MATCHED_PERCENT)
     if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= MATCHED_PERCENT):
         return guess, 0.0
@@ -170,9 +174,18 @@ def register(
     # A heading off by sigma costs as much as a misfit of 0.1 under every cell.
     theta_weight = 0.01 / math.radians(heading_sigma_deg) ** 2
     matcher = ScanMatcher(MatchSettings(iterations=(10, 10, 20), search_deg=search_deg,
-                                        prior_weight_theta=theta_weight))  # fmt: skip
-    found = matcher.match(field, pts, guess, prior=guess)
+                                        prior_weight_theta=theta_weight,
+                                        prior_weight_xy=0.0 if start is None else START_WEIGHT))  # fmt: skip
+    prior = guess if start is None else (start[0], start[1], guess[2])
+    found = matcher.match(field, pts, guess, prior=prior)
     return found.pose, found.score
+
+
+#: The pull toward the configured start (cost per m^2, per cell matched). Over eleven sets
+#: of five simulated robots' maps (bench/fleet.py's seeds 0-3 and seven captured before),
+#: the site map within 6 cm: none 71.6 %, 0.01 73.1 %, 0.03 73.9 % (7 sets better by up to
+#: 9 points, 4 worse by up to 1.6), 0.05 71.8 % (docs/fleet.md).
+START_WEIGHT = 0.03
 
 
 #: Fewer of a robot's cells than this where the others' map knows something: nothing to
@@ -210,7 +223,7 @@ def place(
 
     def registered(robot: str, among: list[str], guess: Pose) -> None:
         rest = merge({r: maps[r] for r in among}, placed, maps[robot].resolution)
-        pose, scores[robot] = register(maps[robot], rest, guess)
+        pose, scores[robot] = register(maps[robot], rest, guess, start=configured[robot])
         if scores[robot] >= MIN_MATCH_SCORE:
             placed[robot] = pose
 
