@@ -257,9 +257,10 @@ class RobotScanMapper:
             and self._unmapped_m >= self.unmapped_drive_m
         ):
             turning = False
-        self._unmapped = self._unmapped + 1 if turning else 0
-        if not turning:
-            self._unmapped_m = 0.0
+        if turning:
+            self._unmapped += 1
+        else:
+            self._unmapped, self._unmapped_m = 0, 0.0
         front = self.mapper if isinstance(self.mapper, Mapper) else self.mapper.front
         scans = front.stats.scans
         if int(np.count_nonzero(scan.valid())) < self.blind_returns:
