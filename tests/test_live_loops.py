@@ -16,6 +16,7 @@ import math
 import threading
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytest.importorskip("gtsam")
@@ -23,7 +24,7 @@ pytest.importorskip("gtsam")
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.live import LiveMapping
-from services.mapping.mapper import Pose, Scan
+from services.mapping.mapper import Pose, Scan, relative
 from services.stream import LiveStream
 from services.workers import DeviceWorker
 
@@ -133,6 +134,39 @@ def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishi
     paths = [n for what, n in sink.sent if what == "path"]
     assert paths == sorted(paths) and paths[-1] <= len(scans) - 1, paths
     assert any(n % 10 != 1 for n in paths), paths
+    x, y, yaw = slam.pose
+    end = scans[-1][1]
+    assert math.hypot(x - end[0], y - end[1]) < 0.05
+    assert abs(math.degrees(math.remainder(yaw - end[2], 2 * math.pi))) < 1.0
+
+
+def test_a_long_rebuild_runs_over_the_next_scans_on_a_map_of_the_keyframes_near_the_robot() -> None:
+    """A rebuild of more keyframes than ``rebuild_per_scan`` is stepped over the next scans
+    (no scan waits for the whole map); meanwhile the front end matches on a map of the
+    keyframes nearest the robot, the viewers are shown the whole map from before, and the
+    robot is never lost."""
+    from services.mapping.slam import SlamMapper, SlamSettings
+
+    settings = SlamSettings(rebuild_m=0.0, rebuild_per_scan=20)
+    scans = loop_scans()
+    slam = SlamMapper(settings=settings, start=scans[0][1])
+    stepping: list[int] = []  # scans during which a rebuild was under way
+    shown_whole: list[bool] = []
+    errors: list[float] = []  # metres from the truth, each scan
+    before = scans[0][1]
+    for i, (scan, pose) in enumerate(scans):
+        slam.add(scan, relative(before, pose))
+        before = pose
+        if slam._rebuild is not None:
+            stepping.append(i)
+            shown_whole.append(slam.grid is not slam.front.grid)
+        errors.append(math.hypot(slam.pose[0] - pose[0], slam.pose[1] - pose[1]))
+    assert slam.stats.rebuilds >= 1 and len(stepping) >= 3, (slam.stats.rebuilds, stepping)
+    assert all(shown_whole)
+    assert max(errors) < 0.25  # never lost (the first lap drifts 0.2 m before its closure)
+    full = slam.build_map()
+    known = int(np.count_nonzero(full.known()))
+    assert int(np.count_nonzero(slam.grid.known())) > 0.9 * known
     x, y, yaw = slam.pose
     end = scans[-1][1]
     assert math.hypot(x - end[0], y - end[1]) < 0.05

@@ -15,6 +15,7 @@ from robot.sim.scenarios import scenario
 from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel, lateral_inhibition
 from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
 from services.mapping.mapper import Mapper, Pose, Scan, compose, insert_scan, relative
+from services.mapping.rebuild import KeyframeScans
 
 #: The real recordings carried with the project (tests/data/README.md: origins, licences).
 DATA = Path(__file__).resolve().parent / "data"
@@ -93,6 +94,39 @@ def test_a_deferred_filter_gives_the_map_that_filtering_every_update_gives(field
     np.testing.assert_allclose(once.inhibited, every.inhibited, atol=1e-6)
     for level, (a, b) in enumerate(zip(once.pyramid, every.pyramid, strict=True)):
         np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"level {level}")
+
+
+def test_a_map_rebuilt_a_few_keyframes_a_scan_with_the_oldest_retired_is_the_same_map() -> None:
+    """The pose graph's rebuild, stepped over scans, with keyframes beyond the kept ones
+    retired into a map of their own: the map of every scan put in at once."""
+    mapper = Mapper(start=POSE)
+    scans = [(mapper.points(s), mapper.add(s)) for s in room_scans(7)]
+    poses = [pose for _, pose in scans]
+    at_once = OccupancyGrid()
+    with at_once.deferred_filter():
+        for (pts, ranges), pose in scans:
+            insert_scan(at_once, pts, ranges, pose, (0.0, 0.0))
+    kept = KeyframeScans(GridSettings(), (0.0, 0.0), limit=3)
+    for k, ((pts, ranges), _) in enumerate(scans):
+        kept.append(pts, ranges, poses[: k + 1])
+    assert kept.kept_from == 4 and kept.retired is not None
+    with pytest.raises(LookupError, match="keyframe 3's scan is retired"):
+        kept[3]
+    rebuild = kept.rebuild(poses)
+    steps = 1
+    while not rebuild.step(2):
+        steps += 1
+    assert steps == 2
+    stepped = rebuild.finish()
+    np.testing.assert_array_equal(stepped.evidence, at_once.evidence)
+    np.testing.assert_array_equal(stepped.hits, at_once.hits)
+    for level, (a, b) in enumerate(zip(stepped.pyramid, at_once.pyramid, strict=True)):
+        np.testing.assert_allclose(a, b, atol=1e-6, err_msg=f"level {level}")
+    # The kept one nearest keyframe 6 (itself), from nothing: what a map of it alone has.
+    part = kept.rebuild_near(poses, 6, 1).finish()
+    alone = OccupancyGrid()
+    insert_scan(alone, *scans[6][0], poses[6], (0.0, 0.0))
+    np.testing.assert_array_equal(part.evidence, alone.evidence)
 
 
 def test_grid_grows_and_keeps_what_it_had() -> None:

@@ -307,11 +307,15 @@ class OccupancyGrid:
     def deferred_filter(self) -> Iterator[None]:
         """Updates inside add evidence only; Eq. 1 and the pyramid follow once, on the whole
         grid: the same map (to float rounding), twice as fast, for rebuilding a map."""
-        self._deferred = self.settings.inhibition != "recurrent"  # that one changes evidence
+        # "recurrent" filters the evidence itself, every update: it cannot wait.
+        deferred = self._deferred = self.settings.inhibition != "recurrent"
         try:
             yield
+        except GeneratorExit:  # given up unfinished (a rebuild restarted): nobody reads it
+            deferred = False
+            raise
         finally:
-            self._deferred, deferred = False, self._deferred
+            self._deferred = False
             if deferred:
                 self.refilter()
 

@@ -16,7 +16,6 @@ from the optimised keyframes. Every scan's pose is kept relative to its keyframe
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import time
@@ -31,6 +30,7 @@ from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.loops import FrozenField, LoopSearch, Submap, nearest_submaps, share_inside
 from services.mapping.mapper import Mapper, Pose, Scan, base_points, compose, insert_scan, relative
 from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
+from services.mapping.rebuild import KeyframeScans, MapRebuild
 from services.mapping.wheels import WheelSettings
 
 Array = np.ndarray[Any, Any]
@@ -73,9 +73,9 @@ class SlamSettings:
     #: The front end's map is rebuilt when a closure moves the robot more than this.
     rebuild_m: float = 0.05
     rebuild_deg: float = 0.5
-    #: Keyframe scans kept for rebuilding the map: beyond, the oldest goes into a retired
-    #: map at its pose of then, and only newer keyframes move with later closures (memory
-    #: stays bounded on a robot that drives for days: 5,000 URG scans are 80 MB).
+    #: Keyframes put into the rebuilding map per scan (``services/mapping/rebuild.py``).
+    rebuild_per_scan: int = 50
+    #: Keyframe scans kept for rebuilding the map (:class:`KeyframeScans`: 5,000 are 80 MB).
     max_keyframe_scans: int = 5000
     #: Finished submaps kept for the loop search (a URG's is a few hundred kB); beyond, the
     #: oldest are dropped, and the places only they mapped are no longer recognised.
@@ -84,9 +84,10 @@ class SlamSettings:
     max_scan_poses: int = 50_000
 
     def __post_init__(self) -> None:
-        for name in ("max_keyframe_scans", "max_submaps", "max_scan_poses"):
-            if getattr(self, name) < 2:
-                raise ValueError(f"{name}: expected at least 2, got {getattr(self, name)}")
+        least = {"max_keyframe_scans": 2, "max_submaps": 2, "max_scan_poses": 2}
+        for name, low in {**least, "rebuild_per_scan": 1}.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}: expected at least {low}, got {getattr(self, name)}")
 
 
 @dataclass
@@ -143,11 +144,10 @@ class SlamMapper:
         #: Keyframe poses: optimised (the graph's frame), and as the front end had them.
         self.estimates: list[Pose] = []
         self.front_poses: list[Pose] = []
-        #: Keyframe scans (base-frame points and ranges), for submaps and the final map.
-        #: None once retired into ``retired`` (``max_keyframe_scans``).
-        self.keyframe_points: list[tuple[Array, Array] | None] = []
-        self.retired: OccupancyGrid | None = None
-        self._kept_from = 0  # the oldest keyframe whose scan is kept
+        #: Keyframe scans, for submaps, loop searches and rebuilding the map.
+        self.keyframe_scans = KeyframeScans(
+            self.grid_settings, sensor_offset, self.settings.max_keyframe_scans
+        )
         #: Each keyframe's score against its own submap (for judging a closure's).
         self.keyframe_scores: list[float] = []
         self.submaps: list[Submap] = []
@@ -158,6 +158,9 @@ class SlamMapper:
         self.defer_loops = defer_loops
         #: The keyframe whose loop search is due (deferred), if any.
         self.loop_due: int | None = None
+        #: The map being rebuilt after a closure, and the first keyframe it does not have.
+        self._rebuild: tuple[MapRebuild, int] | None = None
+        self._shown: OccupancyGrid | None = None  # the map shown while one is rebuilt
 
     @property
     def pose(self) -> Pose:
@@ -172,8 +175,8 @@ class SlamMapper:
     @property
     def grid(self) -> OccupancyGrid:
         """The map: the front end's, rebuilt from the optimised keyframes after a closure
-        that moved the robot."""
-        return self.front.grid
+        that moved the robot (while a rebuild is under way, the whole map from before it)."""
+        return self.front.grid if self._shown is None else self._shown
 
     def add(
         self,
@@ -205,6 +208,7 @@ class SlamMapper:
         k = len(self.estimates) - 1
         self._newest = relative(self.front_poses[k], self.front.pose)
         self.scan_poses.append(scan.time_s, k, *self._newest)
+        self._rebuild_step()
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
         return self.pose
@@ -243,9 +247,7 @@ class SlamMapper:
         self.isam.update(new, values)
         self.estimates.append(self._estimate(k))
         self.front_poses.append(front)
-        self.keyframe_points.append((pts, ranges))
-        if k + 1 - self._kept_from > st.max_keyframe_scans:
-            self._retire()
+        self.keyframe_scans.append(pts, ranges, self.estimates)
         self.stats.keyframes += 1
         # Submaps: a new one every half submap; each keyframe goes into the two newest.
         if not self.submaps or len(self.submaps[-1].keyframes) >= st.submap_keyframes // 2:
@@ -276,6 +278,7 @@ class SlamMapper:
         k, self.loop_due = self.loop_due, None
         before = self.stats.loops_accepted
         self._close_loops(k)
+        self._rebuild_step()
         return self.stats.loops_accepted - before
 
     def _estimate(self, k: int) -> Pose:
@@ -284,7 +287,7 @@ class SlamMapper:
 
     def _insert(self, submap: Submap, k: int) -> None:
         assert isinstance(submap.grid, OccupancyGrid)  # only unfinished submaps grow
-        pts, ranges = self._scan(k)
+        pts, ranges = self.keyframe_scans[k]
         local = relative(self.estimates[submap.anchor], self.estimates[k])
         insert_scan(submap.grid, pts, ranges, local, self.sensor_offset)
         submap.keyframes.append(k)
@@ -294,7 +297,7 @@ class SlamMapper:
     def _close_loops(self, k: int) -> None:
         st = self.settings
         here = self.estimates[k]
-        pts, _ = self._scan(k)
+        pts, _ = self.keyframe_scans[k]
         if len(pts) < 20:
             return
         added = False
@@ -337,10 +340,10 @@ class SlamMapper:
             self._follow(k)
 
     def _follow(self, k: int) -> None:
-        """After a closure that moves the robot more than ``rebuild_m`` / ``rebuild_deg``:
-        the front end's map is rebuilt from the keyframes at their optimised poses and its
-        robot put at the corrected pose (so the place it came back to is matched as mapped).
-        A smaller correction stays in the graph alone."""
+        """After a closure that moves the robot more than ``rebuild_m`` / ``rebuild_deg``, the
+        front end's map is rebuilt at the optimised poses and its robot put at the corrected
+        pose, so the place it came back to is matched as mapped. A long rebuild runs on over
+        the next scans, the front end meanwhile on a map of the nearest keyframes."""
         st = self.settings
         offset = relative(self.front_poses[k], self.front.pose)
         corrected = compose(self.estimates[k], offset)
@@ -350,9 +353,29 @@ class SlamMapper:
             or abs(math.degrees(jump[2])) > st.rebuild_deg
         ):
             self.stats.rebuilds += 1
-            # Every keyframe is now where the graph has it, in the front end's frame too.
             self.front_poses = list(self.estimates)
-            self.front.relocate(corrected, self.build_map())
+            scans = self.keyframe_scans
+            rebuild = scans.rebuild(self.estimates)
+            if len(scans) - scans.kept_from <= st.rebuild_per_scan:
+                self._rebuild = self._shown = None
+                self.front.relocate(corrected, rebuild.finish())
+                return
+            self._shown = self.front.grid if self._rebuild is None else self._shown
+            self._rebuild = (rebuild, k + 1)
+            near = scans.rebuild_near(self.estimates, k, 2 * st.submap_keyframes)
+            self.front.relocate(corrected, near.finish())
+
+    def _rebuild_step(self) -> None:
+        """The rebuild's next keyframes; once all are in, with those made meanwhile, its map."""
+        if self._rebuild is None:
+            return
+        rebuild, since = self._rebuild
+        if not rebuild.step(self.settings.rebuild_per_scan):
+            return
+        self._rebuild = self._shown = None
+        scans = self.keyframe_scans
+        rebuild.extend((*scans[j], self.front_poses[j]) for j in range(since, len(scans)))
+        self.front.relocate(self.front.pose, rebuild.finish())
 
     def _search(
         self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0
@@ -374,26 +397,4 @@ class SlamMapper:
 
     def build_map(self) -> OccupancyGrid:
         """The whole map from every keyframe at its optimised pose (Eq. 1 in the update)."""
-        retired = self.retired
-        grid = OccupancyGrid(self.grid_settings) if retired is None else copy.deepcopy(retired)
-        with grid.deferred_filter():
-            for k in range(self._kept_from, len(self.keyframe_points)):
-                pts, ranges = self._scan(k)
-                insert_scan(grid, pts, ranges, self.estimates[k], self.sensor_offset)
-        return grid
-
-    def _scan(self, k: int) -> tuple[Array, Array]:
-        kept = self.keyframe_points[k]
-        if kept is None:
-            raise LookupError(f"keyframe {k}'s scan is retired (max_keyframe_scans)")
-        return kept
-
-    def _retire(self) -> None:
-        """The oldest kept keyframe's scan into the retired map, at its pose now."""
-        k = self._kept_from
-        pts, ranges = self._scan(k)
-        if self.retired is None:
-            self.retired = OccupancyGrid(self.grid_settings)
-        insert_scan(self.retired, pts, ranges, self.estimates[k], self.sensor_offset)
-        self.keyframe_points[k] = None
-        self._kept_from += 1
+        return self.keyframe_scans.rebuild(self.estimates).finish()
