@@ -51,7 +51,7 @@ def run(job: tuple[str, str, str, tuple[float, float]]) -> dict[str, Any]:
                        mapper=mapper, start=(dx, dy, 0.0))  # fmt: skip
     trajectory = mapped.trajectory
     relations = read_relations(DATA / f"{log}.relations")
-    tolerance = stamp_tolerances(log, path, trajectory[:, 0])
+    tolerance = stamp_tolerances(scans, trajectory[:, 0])
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     return {"log": log, "mode": mode, "mapper": mapper, "shift_m": [dx, dy],
             "trajectory": trajectory, "trans_m": result.all.trans_m[0],

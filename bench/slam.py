@@ -27,7 +27,6 @@ left out with the reason.
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import math
 import multiprocessing
@@ -63,20 +62,18 @@ Array = np.ndarray[Any, Any]
 EXACT_S = 1e-4
 
 
-def stamp_tolerances(log: str, path: Path, times: Array) -> float | Array:
-    """Per scan of ``times`` (its stamps, s), how far a relation's stamp may be from it."""
-    if log != "intel":
-        return EXACT_S
+def stamp_tolerances(scans: list[LoggedScan], times: Array) -> float | Array:
+    """Per scan of ``times`` (its stamps, s), how far a relation's stamp may be from it:
+    a scan whose stamp was rebuilt from a logger stamp of 6 significant digits (Intel's
+    "keyframe" scans, tests/data/README.md) within half its last digit, any other within
+    ``EXACT_S``."""
     coarse: dict[float, float] = {}
-    with gzip.open(path, "rt") as lines:
-        for line in lines:
-            t = line.split()
-            if t[:1] != ["FLASER"] or len(t) < int(t[1]) + 11 or t[int(t[1]) + 9] != "keyframe":
-                continue
-            n = int(t[1])
-            logger = abs(float(t[n + 10]))
-            digit = 10.0 ** (math.floor(math.log10(logger)) - 5) if logger > 0 else 0.0
-            coarse[float(t[n + 8])] = 0.5 * digit + EXACT_S
+    for s in scans:
+        if s.host == "keyframe" and s.logger_s:
+            digit = 10.0 ** (math.floor(math.log10(abs(s.logger_s))) - 5)
+            coarse[s.scan.time_s] = 0.5 * digit + EXACT_S
+    if not coarse:
+        return EXACT_S
     return np.array([coarse.get(float(x), EXACT_S) for x in times])
 
 
@@ -144,7 +141,7 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         pictures.mkdir(parents=True, exist_ok=True)
         path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
         (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(mapped.grid(), path_xy))
-    tolerance = stamp_tolerances(log, path, trajectory[:, 0])
+    tolerance = stamp_tolerances(scans, trajectory[:, 0])
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     exact = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=EXACT_S)
 

@@ -108,3 +108,20 @@ def test_the_real_relation_files_read_and_bad_lines_are_named(tmp_path: Path) ->
     bad.write_text("1 2 0 0\n")
     with pytest.raises(RelationsError, match=r":1: 4 columns, not 8"):
         read_relations(bad)
+
+
+def test_intel_relations_match_within_each_scans_stamp_precision() -> None:
+    """Intel's merged log: its "keyframe" scans carry stamps rebuilt from 6-digit logger
+    stamps (tests/data/README.md), so they match within half their last digit; the rest
+    within 0.1 ms. That finds the README's 437 relations but one."""
+    from bench.slam import EXACT_S, stamp_tolerances
+    from services.mapping.logs import read_carmen
+
+    scans = list(read_carmen(DATA / "intel-raw.log.gz"))
+    assert sum(s.host == "keyframe" for s in scans) == 689
+    times = np.array([s.scan.time_s for s in scans])
+    poses = np.array([s.reference for s in scans])
+    relations = read_relations(DATA / "intel.relations")
+    tolerance = stamp_tolerances(scans, times)
+    assert score(times, poses, relations, tolerance_s=tolerance).all.relations == 436
+    assert score(times, poses, relations, tolerance_s=EXACT_S).all.relations == 307

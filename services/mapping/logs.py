@@ -51,6 +51,10 @@ class LoggedScan:
     odometry: Pose | None
     #: Reference (corrected) pose of the scan, when the log carries one.
     reference: Pose | None = None
+    #: CARMEN's host field and logger stamp (s), when the log carries them: they tell a
+    #: merged log's sources apart (tests/data/README.md, Intel's "keyframe" scans).
+    host: str = ""
+    logger_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -164,7 +168,9 @@ def read_carmen(path: Path, *, max_range_m: float = 40.0) -> Iterator[LoggedScan
                 odom_at_previous_scan = odom_now
                 time_s = float(tokens[8 + n]) if len(tokens) > 8 + n else 0.0
                 scan = Scan(ranges, angles, time_s, 0.02, max_range_m)
-                yield LoggedScan(scan, increment, (x, y, th))
+                host = tokens[9 + n] if len(tokens) > 9 + n else ""
+                logger = float(tokens[10 + n]) if len(tokens) > 10 + n else None
+                yield LoggedScan(scan, increment, (x, y, th), host, logger)
         except (ValueError, IndexError, ArithmeticError) as error:
             if isinstance(error, LogFormatError):
                 raise
