@@ -101,3 +101,35 @@ def test_odometry_reading_seven_percent_long_still_follows_the_room() -> None:
         mapper.add(scan, (0.0428, 0.0, step[2]) if k else None)
     x, y, _ = mapper.pose
     assert math.hypot(x - poses[-1][0], y - poses[-1][1]) < 0.03
+
+
+@pytest.mark.parametrize("gap_s", [1.0, 1e9])
+def test_after_a_long_gap_the_last_motion_does_not_overrule_the_wheels(gap_s: float) -> None:
+    """Intel's log opens with the robot turning on the spot (scans 1-11), then driving 1 m
+    between scans 3.6 s apart. "The last motion" is then a turn without travel, and where
+    the corridor looks alike 1 m on, that guess fits as well as the wheels': taken, the
+    map loses the metre. The corrected log (the same scans, the reference poses) says
+    each step; the wheels' guess, kept, follows it."""
+    from services.mapping.logs import read_carmen
+    from services.mapping.wheels import WheelSettings
+
+    raw = list(read_log(DATA / "intel-raw.log.gz"))[:40]
+    corrected = list(read_carmen(DATA / "intel-corrected.log.gz"))[:40]
+    same = zip(raw, corrected, strict=True)
+    assert all(np.array_equal(a.scan.ranges_m, b.scan.ranges_m) for a, b in same)
+    mapper = Mapper(
+        sensor_offset=detect(DATA / "intel-raw.log.gz").sensor_offset,
+        wheels=WheelSettings(overrule_max_gap_s=gap_s),
+    )
+    poses = [mapper.add(s.scan, s.odometry) for s in raw]
+    misses = []
+    for k in range(11, 39):
+        truth = corrected[k].reference, corrected[k + 1].reference
+        assert truth[0] is not None and truth[1] is not None
+        step = relative(truth[0], truth[1])
+        found = relative(poses[k], poses[k + 1])
+        misses.append(math.dist(found[:2], step[:2]))
+    if gap_s == 1.0:
+        assert max(misses) < 0.15, [round(m, 2) for m in misses]
+    else:  # as it was: a metre lost
+        assert max(misses) > 0.5, [round(m, 2) for m in misses]

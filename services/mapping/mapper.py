@@ -168,6 +168,7 @@ class Mapper:
         #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
+        self._last_time_s = -math.inf  # the previous scan's stamp (s)
         self.stats = MapperStats()
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
@@ -269,7 +270,13 @@ class Mapper:
                 self.grid, pts, guess, prior=guess, weights=weights, search_deg=search
             )
             wheels = self.wheels.settings
-            if odometry is not None and not still and wheels.overrule:
+            gap = time_s - self._last_time_s
+            if (
+                odometry is not None
+                and not still
+                and wheels.overrule
+                and gap <= wheels.overrule_max_gap_s
+            ):
                 # Wheels can be wrong outright, not only a little: fr079's report forward
                 # while the robot backs up (scans 1373-1401, 10 cm a scan). The scan, matched
                 # from the robot's last motion too, overrules them when it fits better.
@@ -312,6 +319,7 @@ class Mapper:
         self.stats.scans += 1
         self.stats.seconds.append(time.perf_counter() - started)
         self.trajectory.append(time_s, *self.pose)
+        self._last_time_s = time_s
         return self.pose
 
     def _insertion_pose(self) -> Pose:

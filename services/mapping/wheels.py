@@ -33,12 +33,22 @@ class WheelSettings:
     overrule: bool = True
     overrule_apart_m: float = 0.05
     overrule_apart_deg: float = 2.0
+    #: ... but only when the scan follows the last within this (seconds): the last motion
+    #: predicts the next only over a short gap. Intel's log opens with scans 3.6 s and 1 m
+    #: apart, after turns on the spot, where "the last motion" is a turn with no travel.
+    overrule_max_gap_s: float = 1.0
 
     def __post_init__(self) -> None:
         low, high = self.scale_limits
         if not (0.0 < low <= 1.0 <= high and math.isfinite(high)):
             raise ValueError(f"scale_limits must be 0 < low <= 1 <= high, got {self.scale_limits}")
-        for name in ("horizon_m", "settle_m", "overrule_apart_m", "overrule_apart_deg"):
+        for name in (
+            "horizon_m",
+            "settle_m",
+            "overrule_apart_m",
+            "overrule_apart_deg",
+            "overrule_max_gap_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
