@@ -9,7 +9,11 @@ second and at once after a loop closure, each with its path (the graph's optimis
 
 With the pose graph, a keyframe's loop search (and the map's rebuild after a closure that
 moved the robot) is a call of its own on the worker, after the scan's match: the event
-loop never waits for it, and the URG's next scan is read when it returns.
+loop never waits for it, and the URG's next scan is read when it returns. A rebuild of
+more than 50 keyframes goes on a slice at a time with the next scans
+(``services/mapping/rebuild.py``); until it is done the viewers get the map from before
+the closure with the corrected path, and the corrected map at the next second's publish
+after it is.
 """
 
 from __future__ import annotations
