@@ -4,9 +4,10 @@ After a loop closure the pose graph rebuilds the front end's map from every keyf
 corrected pose. On Intel's lab that is 2,000 keyframes, 1-2.5 s on this machine (0.5-1 ms
 a keyframe, most of it per-call overhead), and a robot's mapping cannot stop that long: the
 URG sends a scan every 100 ms. So the keyframes go in a few per scan, while the front end
-goes on matching against the map it has; the new map replaces it when complete
-(``SlamMapper``). Eq. 1 and the matching pyramid are computed once, at the end
-(:meth:`OccupancyGrid.deferred_filter`: the same map as filtering after every scan).
+matches against a map of the keyframes nearest the robot (its old map has the place it came
+back to twice: ``SlamMapper``); the new map replaces it when complete. Eq. 1 and the
+matching pyramid are computed once, at the end (:meth:`OccupancyGrid.deferred_filter`:
+the same map as filtering after every scan).
 """
 
 from __future__ import annotations
