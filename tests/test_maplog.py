@@ -156,6 +156,24 @@ def test_checked_carries_a_skipped_scans_odometry_to_the_next() -> None:
     assert moved[0] == pytest.approx(0.1 + 0.1 * math.cos(0.1)) and moved[2] == pytest.approx(0.2)
 
 
+def test_a_short_step_stamped_milliseconds_after_the_last_is_no_jump() -> None:
+    """A merged log's stamps can be milliseconds off (Intel's put 3 cm steps 3 ms apart,
+    10 m/s): a step under half a metre is kept however close the stamps; a kilometre is
+    dropped however far apart. The scan's other fields go through."""
+    from services.mapping.logs import LoggedScan
+    from services.mapping.mapper import Scan
+
+    angles = np.linspace(-1.5, 1.5, 50)
+    scans = [Scan(np.full(50, 2.0), angles, t) for t in (0.0, 0.003, 0.006, 100.0)]
+    steps = [None, (0.04, 0.0, 0.0), (0.6, 0.0, 0.0), (3000.0, 0.0, 0.0)]
+    logs = [LoggedScan(s, o, None, "keyframe", 1.0) for s, o in zip(scans, steps, strict=True)]
+    checks = LogChecks()
+    out = list(checked(logs, checks))
+    assert [o.odometry for o in out] == [None, (0.04, 0.0, 0.0), None, None]
+    assert checks.odometry_jumps == 2
+    assert all(o.host == "keyframe" and o.logger_s == 1.0 for o in out)
+
+
 @pytest.mark.skipif(not graph_available(), reason="GTSAM (the slam extra) is not installed")
 def test_the_pose_graph_maps_the_same_head_and_reports_its_closures(tmp_path: Path) -> None:
     summary = map_log(write(tmp_path, head_lines()), tmp_path / "out")

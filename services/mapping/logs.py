@@ -17,6 +17,7 @@ before it in the file (timestamps are not monotonic in the Intel log).
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import math
 from collections.abc import Iterator
@@ -190,8 +191,9 @@ class LogChecks:
     #: Scans stamped more than ``max_back_s`` before the newest scan so far: skipped.
     time_backwards: int = 0
     #: Odometry increments that are not finite, or faster than ``max_speed_m_s`` over their
-    #: interval (or longer than ``max_step_m`` when there are no timestamps): dropped, so
-    #: that scan is matched from the last motion alone.
+    #: interval and longer than ``min_jump_m`` (or longer than ``max_step_m`` when there are
+    #: no timestamps): dropped, so that scan is matched from the last motion alone. (A merged
+    #: log's stamps can be milliseconds off: Intel's put 3 cm steps 3 ms apart.)
     odometry_jumps: int = 0
 
 
@@ -203,6 +205,7 @@ def checked(
     max_back_s: float = 1.0,
     max_speed_m_s: float = 10.0,
     max_step_m: float = 5.0,
+    min_jump_m: float = 0.5,
 ) -> Iterator[LoggedScan]:
     """The scans worth mapping, in order, counted into ``checks``: see :class:`LogChecks`."""
     newest = -math.inf
@@ -214,7 +217,7 @@ def checked(
         if odometry is not None:
             dt = None if last_time is None else abs(scan.time_s - last_time)
             step = math.hypot(odometry[0], odometry[1])
-            limit = max_step_m if not dt else max(max_speed_m_s * dt, 0.05)
+            limit = max_step_m if not dt else max(max_speed_m_s * dt, min_jump_m)
             if not all(math.isfinite(v) for v in odometry) or step > limit:
                 checks.odometry_jumps += 1
                 odometry = None
@@ -232,4 +235,4 @@ def checked(
             continue
         newest = max(newest, scan.time_s)
         last_time = scan.time_s
-        yield LoggedScan(scan, odometry, logged.reference)
+        yield dataclasses.replace(logged, odometry=odometry)
