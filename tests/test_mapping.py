@@ -220,6 +220,10 @@ def test_bad_log_lines_are_named(tmp_path: Path) -> None:
         list(read_carmen(carmen))
     with pytest.raises(FileNotFoundError, match="no such log"):
         list(read_carmen(tmp_path / "missing.log"))
+    # A garbled logger stamp (provenance only, never mapped) leaves the scan to be mapped.
+    carmen.write_text("FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 12.5 host garbled\n")
+    (scan,) = read_carmen(carmen)
+    assert scan.host == "host" and scan.logger_s is None and scan.scan.time_s == 12.5
 
 
 def test_map_png_shows_exactly_the_pgm_classes(tmp_path: Path) -> None:

@@ -170,12 +170,21 @@ def read_carmen(path: Path, *, max_range_m: float = 40.0) -> Iterator[LoggedScan
                 time_s = float(tokens[8 + n]) if len(tokens) > 8 + n else 0.0
                 scan = Scan(ranges, angles, time_s, 0.02, max_range_m)
                 host = tokens[9 + n] if len(tokens) > 9 + n else ""
-                logger = float(tokens[10 + n]) if len(tokens) > 10 + n else None
+                logger = _stamp(tokens[10 + n]) if len(tokens) > 10 + n else None
                 yield LoggedScan(scan, increment, (x, y, th), host, logger)
         except (ValueError, IndexError, ArithmeticError) as error:
             if isinstance(error, LogFormatError):
                 raise
             raise LogFormatError(f"{path}:{number}: bad {kind} line: {error}") from None
+
+
+def _stamp(text: str) -> float | None:
+    """A logger stamp (s), or None where it is no number: it only tells a merged log's
+    sources apart, so a garbled one does not stop the scan being mapped."""
+    try:
+        return float(text)
+    except ValueError:
+        return None
 
 
 @dataclass
