@@ -367,7 +367,8 @@ def test_the_damped_step_solves_what_numpy_solves() -> None:
         h, g = a @ a.T, rng.normal(size=3)
         damping = float(rng.choice([0.0, 1e-6, 1e-3, 1.0, 1e3]))
         lhs = h + np.diag(damping * (np.diag(h) + 1e-9))
-        got = _solve3(h, g, damping)
+        upper = (h[0, 0], h[0, 1], h[0, 2], h[1, 1], h[1, 2], h[2, 2])
+        got = _solve3(upper, (g[0], g[1], g[2]), damping)
         assert got is not None
         np.testing.assert_allclose(got, np.linalg.solve(lhs, g), rtol=1e-7, atol=1e-12)
-    assert _solve3(np.zeros((3, 3)), np.ones(3)) is None
+    assert _solve3((0.0,) * 6, (1.0, 1.0, 1.0)) is None

@@ -39,10 +39,12 @@ def test_the_sdist_installs_a_robotd_that_checks_and_simulates(tmp_path: Path) -
         "LICENSE",
         "docs/room_cloud_top.png",
         "tests/data/README.md",
+        "services/mapping/_bilinear.c",
     ):
         assert needed in names, needed  # fmt: skip
     with zipfile.ZipFile(wheel) as archive:
         modules = [n for n in archive.namelist() if n.endswith(".py")]
+        assert "services/mapping/_bilinear.pyi" in archive.namelist()  # mypy for users
     assert not any(n.startswith(("tests/", "bench/")) for n in modules)
     # A clean venv: robotd from the sdist; its dependencies, at the versions this suite runs
     # with, from this environment's site-packages (a path only: its editable robotd is not

@@ -7,8 +7,9 @@ the matcher. robotd matches each scan to the occupancy map itself the way Hector
 * the map *is* the lateral-inhibited grid: matching against it is what puts LI in the loop
   (an ICP against stored points would never see the filter);
 * it needs no nearest-neighbour search and no map point set: one bilinear lookup and its
-  analytic gradient per beam per iteration, about 30 us for 682 beams in numpy, so the whole
-  update (match + ray update + Eq. 1) fits in 3 ms at 4 cm cells;
+  analytic gradient per beam per iteration, summed in C (``_bilinear.c``, a few us for 682
+  beams; numpy's ``_sums_numpy`` where no compiler was at install, about 60 us), so the whole
+  update (match + ray update + Eq. 1) takes about 1 ms at 4 cm cells;
 * it is sub-cell accurate (bilinear interpolation) and has a wide basin when started on the
   2x and 4x coarser levels of the map, which is what odometry-free matching needs.
 
@@ -26,6 +27,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+try:  # the inner sums compiled (_bilinear.c); numpy's when no compiler was at install
+    import services.mapping._bilinear as _bilinear
+except ImportError:  # pragma: no cover - the build needs gcc and Python's headers
+    _bilinear = None  # type: ignore[assignment]
+
 
 class MatchField(Protocol):
     """What the matcher reads of a map: an :class:`~services.mapping.grid.OccupancyGrid`,
@@ -38,7 +44,9 @@ class MatchField(Protocol):
 
 
 Array = np.ndarray[Any, Any]
-_DIAG = np.diag_indices(3)
+#: The upper triangle of a symmetric 3 x 3 matrix (h00, h01, h02, h11, h12, h22).
+Upper = tuple[float, float, float, float, float, float]
+Sums = tuple[float, float, Upper, tuple[float, float, float]]
 
 
 @dataclass(frozen=True)
@@ -103,7 +111,9 @@ def _sample(field: Array, uv: Array) -> tuple[Array, Array, Array]:
     frac = uv - cell
     fu, fv = frac[:, 0], frac[:, 1]
     corners = field.take((cell[:, 1] * cols + cell[:, 0])[:, None] + _corners(cols))
-    m00, m01, m10, m11 = corners.T
+    # In float64 from the corners on (the map is float32, a finished submap's float16), as
+    # _bilinear.c computes: the two differ only in the order of their sums.
+    m00, m01, m10, m11 = corners.astype(np.float64, copy=False).T
     d_top = m01 - m00
     d_bottom = m11 - m10
     top = m00 + fu * d_top
@@ -173,22 +183,53 @@ def _catmull_rom(t: Array) -> tuple[Array, Array]:
     return weights, derivatives
 
 
-def _solve3(h: Array, g: Array, damping: float = 0.0) -> tuple[float, float, float] | None:
-    """Solve the 3 x 3 symmetric system ``h x = g`` with Levenberg-Marquardt's ``damping``
-    added to the diagonal (Cramer's rule, on Python floats: numpy's solve, and numpy's
-    scalars, cost more in call overhead than the arithmetic); None when singular."""
-    (a, b, c), (_, d, e), (_, _, f) = h.tolist()
+def _sums_numpy(
+    field: Array,
+    beams: Array,
+    c: float,
+    sn: float,
+    shift_u: float,
+    shift_v: float,
+    scale: float,
+    sample: Any = _sample,
+) -> Sums:
+    """One Gauss-Newton iteration's sums, as ``_bilinear.sums`` computes them in C: the
+    beams ((N, 2), cells) rotated by (c, sn) and shifted, the map sampled under them; the
+    cost sum (1 - M)^2, the mean M, J^T J's upper triangle and J^T r (J's rows: d/dx and
+    d/dy with ``scale`` cells per metre, and d/dtheta through the beam turned a quarter)."""
+    q = beams @ np.array(((c, sn), (-sn, c)))  # rotated beams, cells
+    m, du, dv = sample(field, q + np.array((shift_u, shift_v)))
+    r = 1.0 - m
+    # Written into one buffer: np.stack costs more than the arithmetic here.
+    jac = np.empty((3, len(r)))
+    np.multiply(du, scale, out=jac[0])
+    np.multiply(dv, scale, out=jac[1])
+    np.subtract(dv * q[:, 0], du * q[:, 1], out=jac[2])
+    (a, b, c_), (_, d, e), (_, _, f) = (jac @ jac.T).tolist()
+    g0, g1, g2 = (jac @ r).tolist()
+    mean = float(m.mean()) if len(m) else 0.0
+    return float(r @ r), mean, (a, b, c_, d, e, f), (g0, g1, g2)
+
+
+def _solve3(
+    h: Upper, g: tuple[float, float, float], damping: float = 0.0
+) -> tuple[float, float, float] | None:
+    """Solve the 3 x 3 symmetric system ``h x = g`` (``h``: its upper triangle) with
+    Levenberg-Marquardt's ``damping`` added to the diagonal (Cramer's rule, on Python floats:
+    numpy's solve, and numpy's scalars, cost more in call overhead than the arithmetic);
+    None when singular."""
+    a, b, c, d, e, f = h
     a += damping * (a + 1e-9)
     d += damping * (d + 1e-9)
     f += damping * (f + 1e-9)
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     if not math.isfinite(det) or abs(det) < 1e-300:
         return None
-    g0, g1, g2 = g.tolist()
+    g0, g1, g2 = g
     x0 = (g0 * (d * f - e * e) - b * (g1 * f - e * g2) + c * (g1 * e - d * g2)) / det
     x1 = (a * (g1 * f - e * g2) - g0 * (b * f - e * c) + c * (b * g2 - g1 * c)) / det
     x2 = (a * (d * g2 - g1 * e) - b * (b * g2 - g1 * c) + g0 * (b * e - d * c)) / det
-    return float(x0), float(x1), float(x2)
+    return x0, x1, x2
 
 
 class ScanMatcher:
@@ -242,13 +283,12 @@ class ScanMatcher:
         n = max(1, len(pts))
         levels = min(grid.levels, len(s.iterations))
         total = 0
-        hessian = np.eye(3)
+        hessian: Upper = (1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
         score = 0.0
-        score_field = np.zeros(1)
         wxy, wth = (s.prior_weight_xy, s.prior_weight_theta) if weights is None else weights
         use_prior = prior is not None and bool(wxy or wth)
         prior_x, prior_y, prior_th = prior if prior is not None else guess
-        w = np.array([wxy, wxy, wth]) * n
+        w_xy, w_th = wxy * n, wth * n
         passes = [(lv, s.iterations[levels - 1 - lv], _sample) for lv in range(levels - 1, -1, -1)]
         if s.bicubic_iterations:
             passes.append((0, s.bicubic_iterations, _sample_bicubic))
@@ -258,47 +298,41 @@ class ScanMatcher:
             # Coarse levels see blocks of 2^level cells: every 2^level-th beam is enough.
             scale = 1.0 / cell  # cells per metre at this level
             sub = pts[:: 1 << level] * scale  # beams in cells, base frame
+            kernel = _bilinear.sums if _bilinear is not None and sample is _sample else None
             # Levenberg-Marquardt on Hector's cost: a step that raises the cost is undone
             # and retried with more damping, so a weak, young map cannot throw the pose
             # metres away; translation steps are also held to one cell of the level.
             damping = 1e-3
             best_cost = math.inf
             best = (x, y, th)
-            h = np.eye(3)
-            g = np.zeros(3)
+            h: Upper = (1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
+            g = (0.0, 0.0, 0.0)
             for _ in range(iterations):
-                c, sn = math.cos(th), math.sin(th)
-                q = sub @ np.array(((c, sn), (-sn, c)))  # rotated beams, cells
                 shift = ((x - grid.origin[0]) * scale - 0.5, (y - grid.origin[1]) * scale - 0.5)
-                uv = q + shift
-                m, du, dv = sample(field, uv)
-                r = 1.0 - m
-                cost = float(r @ r)
+                c, sn = math.cos(th), math.sin(th)
+                if kernel is not None:
+                    cost, mean, hs, gs = kernel(field, sub, c, sn, *shift, scale)
+                else:
+                    cost, mean, hs, gs = _sums_numpy(field, sub, c, sn, *shift, scale, sample)
                 if use_prior:
                     dth_prior = math.atan2(math.sin(prior_th - th), math.cos(prior_th - th))
-                    cost += float(
-                        w[0] * ((prior_x - x) ** 2 + (prior_y - y) ** 2) + w[2] * dth_prior**2
-                    )
+                    cost += w_xy * ((prior_x - x) ** 2 + (prior_y - y) ** 2) + w_th * dth_prior**2
                 total += 1
                 if cost > best_cost:
                     x, y, th = best  # reject: back to the best pose, damp harder
                     damping *= 10.0
                 else:
                     best_cost, best = cost, (x, y, th)
-                    score_field = m
+                    score = mean
                     damping = max(damping / 3.0, 1e-6)
-                    # d(cost terms)/d(x, y, theta): gradient per metre, and per radian
-                    # through the beam rotated a quarter turn (in cells).
-                    # Written into one buffer: np.stack costs more than the arithmetic here.
-                    jac = np.empty((3, len(r)))
-                    np.multiply(du, scale, out=jac[0])
-                    np.multiply(dv, scale, out=jac[1])
-                    np.subtract(dv * q[:, 0], du * q[:, 1], out=jac[2])
-                    h = jac @ jac.T
-                    g = jac @ r
-                    if use_prior:
-                        h[_DIAG] += w
-                        g += w * np.array([prior_x - x, prior_y - y, dth_prior])
+                    h, g = hs, gs
+                    if use_prior:  # the pull toward the prior, on the diagonal
+                        h = (h[0] + w_xy, h[1], h[2], h[3] + w_xy, h[4], h[5] + w_th)
+                        g = (
+                            g[0] + w_xy * (prior_x - x),
+                            g[1] + w_xy * (prior_y - y),
+                            g[2] + w_th * dth_prior,
+                        )
                     hessian = h
                 solved = _solve3(h, g, damping)
                 if solved is None:
@@ -315,9 +349,9 @@ class ScanMatcher:
                     break
                 x, y, th = best[0] + sx, best[1] + sy, best[2] + sth
             x, y, th = best
-            score = float(score_field.mean())
         th = math.atan2(math.sin(th), math.cos(th))
-        return Match(x, y, th, score, total, hessian)
+        a, b, c, d, e, f = hessian
+        return Match(x, y, th, score, total, np.array(((a, b, c), (b, d, e), (c, e, f))))
 
     def _search_heading(
         self,
