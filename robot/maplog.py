@@ -96,6 +96,7 @@ def map_log(
         "log": str(log),
         "mapper": "pose graph" if use_graph else "scan matcher",
         "odometry": odometry,
+        "laser_offset_m": list(info.sensor_offset),
         "scans_read": checks.read,
         "scans_mapped": len(scans),
         "skipped": {

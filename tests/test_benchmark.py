@@ -125,3 +125,30 @@ def test_intel_relations_match_within_each_scans_stamp_precision() -> None:
     tolerance = stamp_tolerances(scans, times)
     assert score(times, poses, relations, tolerance_s=tolerance).all.relations == 436
     assert score(times, poses, relations, tolerance_s=EXACT_S).all.relations == 307
+
+
+def test_fr079_mapped_at_its_robots_centre_scores_as_the_benchmark_measures_it() -> None:
+    """fr079's laser sits 4 cm behind the robot's centre (its ``PARAM
+    robot_frontlaser_offset -0.04``), and the relations are the centre's: the first 2,000
+    scans mapped with the log's own offset score 0.0275 m (revisits 0.037 m) over the 612
+    relations among them, as if the laser sat at the centre 0.0341 m (0.0525 m): the error
+    such an offset makes grows with each relation's turn."""
+    from services.mapping.logs import detect, read_log
+    from services.mapping.mapper import Mapper
+
+    path = DATA / "fr079-raw.log.gz"
+    assert detect(path).sensor_offset == (-0.04, 0.0)
+    scans = list(read_log(path))[:2000]
+    times = np.array([s.scan.time_s for s in scans])
+    relations = read_relations(DATA / "fr079.relations")
+
+    def mapped(offset: tuple[float, float]) -> tuple[float, float]:
+        mapper = Mapper(sensor_offset=offset)
+        poses = np.array([mapper.add(s.scan, s.odometry) for s in scans])
+        s = score(times, poses, relations)
+        assert s.all.relations == 612
+        return s.all.trans_m[0], s.revisit.trans_m[0]
+
+    at_centre, at_laser = mapped((-0.04, 0.0)), mapped((0.0, 0.0))
+    assert at_centre[0] < 0.030 and at_centre[1] < 0.045, at_centre
+    assert at_laser[0] > at_centre[0] + 0.004 and at_laser[1] > at_centre[1] + 0.01, at_laser

@@ -13,7 +13,7 @@ import pytest
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.grid import GridSettings, OccupancyGrid, inhibition_kernel, lateral_inhibition
-from services.mapping.logs import LogFormatError, read_breezyslam, read_carmen
+from services.mapping.logs import LogFormatError, detect, read_breezyslam, read_carmen
 from services.mapping.mapper import Mapper, Pose, Scan, compose, insert_scan, relative
 from services.mapping.rebuild import KeyframeScans
 
@@ -224,6 +224,24 @@ def test_bad_log_lines_are_named(tmp_path: Path) -> None:
     carmen.write_text("FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 12.5 host garbled\n")
     (scan,) = read_carmen(carmen)
     assert scan.host == "host" and scan.logger_s is None and scan.scan.time_s == 12.5
+
+
+def test_a_carmen_logs_laser_offset_places_the_laser_and_a_bad_one_is_named(
+    tmp_path: Path,
+) -> None:
+    log = tmp_path / "robot.log"
+    scan = "FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 12.5 host 0.1\n"
+    log.write_text("PARAM robot_frontlaser_offset 0.25 1.0 host 1.0\n" + scan)
+    assert detect(log).sensor_offset == (0.25, 0.0)
+    log.write_text(scan + "PARAM robot_frontlaser_offset 0.25 1.0 host 1.0\n")
+    assert detect(log).sensor_offset == (0.0, 0.0)  # parameters come before the scans
+    assert detect(tmp_path / "missing.log").sensor_offset == (0.0, 0.0)  # the reader names it
+    for value in ("nan", "inf", "-3.5", "0.2.5"):
+        log.write_text(f"# head\nPARAM robot_frontlaser_offset {value} 1.0 host 1.0\n" + scan)
+        with pytest.raises(
+            LogFormatError, match=rf"robot\.log:2: robot_frontlaser_offset: .*'{value}'"
+        ):
+            detect(log)
 
 
 def test_map_png_shows_exactly_the_pgm_classes(tmp_path: Path) -> None:

@@ -12,7 +12,8 @@ beam k at -120 + k * 240/681 degrees counter-clockwise; 0 is no return. The lase
 CARMEN: ``FLASER n r_0 .. r_{n-1} x y theta odom_x odom_y odom_theta ts host ts`` (beam i
 at -90 + i * 180/n degrees, metres) and ``ODOM x y theta tv rv accel ts host ts``. The
 FLASER pose is the corrected (reference) pose; the odometry of a scan is the ODOM line just
-before it in the file (timestamps are not monotonic in the Intel log).
+before it in the file (timestamps are not monotonic in the Intel log). ``PARAM
+robot_frontlaser_offset`` places the laser on the robot (:func:`detect`).
 """
 
 from __future__ import annotations
@@ -65,10 +66,11 @@ class LogInfo:
 
 
 def detect(path: Path) -> LogInfo:
-    """Which format ``path`` is, from its name; raises LogFormatError."""
+    """Which format ``path`` is, from its name, and where its lidar sits on the robot;
+    raises LogFormatError."""
     name = path.name
     if name.endswith((".log", ".log.gz", ".clf", ".clf.gz")):
-        return LogInfo("carmen", (0.0, 0.0))
+        return LogInfo("carmen", (_carmen_laser_offset(path), 0.0))
     if name.endswith(".dat"):
         return LogInfo("breezyslam", (BREEZY_LASER_OFFSET_M, 0.0))
     raise LogFormatError(f"{path}: unknown log format (expected .dat, .log or .log.gz)")
@@ -119,6 +121,38 @@ def read_breezyslam(path: Path) -> Iterator[LoggedScan]:
             ranges = values[24 : 24 + BREEZY_BEAMS] / 1000.0
             scan = Scan(ranges, _BREEZY_ANGLES, values[0] / 1e6, 0.02, 5.6)
             yield LoggedScan(scan, odometry)
+
+
+#: Lines read for a CARMEN log's parameters: they come before its first scan.
+_PARAM_LINES = 10_000
+#: The largest lidar offset believed (metres): a robot is not metres long.
+_MAX_LASER_OFFSET_M = 2.0
+
+
+def _carmen_laser_offset(path: Path) -> float:
+    """How far the front laser sits ahead of the robot's centre (metres), from the log's
+    ``PARAM robot_frontlaser_offset`` (CARMEN's robot module); 0 if the log has none.
+
+    A FLASER scan is taken at the laser, its odometry is the robot's centre's, and the
+    benchmark's relations are the centre's: fr079's laser sits 4 cm behind its centre, and
+    mapping it as if at the centre cost 0.009 m of its mean error (docs/mapping.md)."""
+    if not path.is_file():
+        return 0.0  # the reader names what is wrong with it
+    for number, tokens in _carmen_lines(path):
+        if tokens[0] in ("FLASER", "ROBOTLASER1") or number > _PARAM_LINES:
+            break
+        if tokens[0] == "PARAM" and len(tokens) > 2 and tokens[1] == "robot_frontlaser_offset":
+            try:
+                offset = float(tokens[2])
+            except ValueError:
+                offset = math.nan
+            if not abs(offset) <= _MAX_LASER_OFFSET_M:
+                raise LogFormatError(
+                    f"{path}:{number}: robot_frontlaser_offset: expected metres within "
+                    f"+-{_MAX_LASER_OFFSET_M:g}, got {tokens[2]!r}"
+                )
+            return offset
+    return 0.0
 
 
 def _carmen_lines(path: Path) -> Iterator[tuple[int, list[str]]]:

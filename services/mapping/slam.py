@@ -58,7 +58,7 @@ class SlamSettings:
     #: Finished submaps whose keyframes came within this of the robot are searched.
     loop_radius_m: float = 6.0
     loop_window_m: float = 1.5
-    loop_window_deg: float = 15.0
+    loop_window_deg: float = 20.0
     loop_step_deg: float = 1.0
     #: A closure is accepted when its score reaches this share of the score the keyframe
     #: had against its own submap (scores depend on the sensor's noise), and at least
