@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.slam import DATA, map_scans, stamp_tolerances  # noqa: E402
+from bench.slam import DATA, Stamp, map_scans, stamp_tolerances, stamped  # noqa: E402
 from services.mapping.benchmark import read_relations, score  # noqa: E402
 from services.mapping.logs import detect, read_log  # noqa: E402
 
@@ -46,12 +46,12 @@ SHIFTS: tuple[tuple[float, float], ...] = (
 def run(job: tuple[str, str, str, tuple[float, float]]) -> dict[str, Any]:
     log, mode, mapper, (dx, dy) = job
     path = DATA / f"{log}-raw.log.gz"
-    scans = list(read_log(path))
-    mapped = map_scans(scans, detect(path).sensor_offset, odometry=mode == "odometry",
+    stamps: list[Stamp] = []
+    mapped = map_scans(stamped(read_log(path), stamps), detect(path).sensor_offset, odometry=mode == "odometry",
                        mapper=mapper, start=(dx, dy, 0.0))  # fmt: skip
     trajectory = mapped.trajectory
     relations = read_relations(DATA / f"{log}.relations")
-    tolerance = stamp_tolerances(scans, trajectory[:, 0])
+    tolerance = stamp_tolerances(stamps, trajectory[:, 0])
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     return {"log": log, "mode": mode, "mapper": mapper, "shift_m": [dx, dy],
             "trajectory": trajectory, "trans_m": result.all.trans_m[0],

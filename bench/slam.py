@@ -33,7 +33,7 @@ import multiprocessing
 import resource
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,16 +62,29 @@ Array = np.ndarray[Any, Any]
 EXACT_S = 1e-4
 
 
-def stamp_tolerances(scans: list[LoggedScan], times: Array) -> float | Array:
+#: What the stamp rule needs of a scan: its stamp (s), CARMEN host and logger stamp.
+Stamp = tuple[float, str, float | None]
+
+
+def stamped(scans: Iterable[LoggedScan], stamps: list[Stamp]) -> Iterator[LoggedScan]:
+    """``scans`` passed through as they stream by, each one's :data:`Stamp` kept in
+    ``stamps`` (the scans themselves are not kept: a whole log in memory is 36 MB for fr079,
+    which would count in the run's RSS)."""
+    for s in scans:
+        stamps.append((s.scan.time_s, s.host, s.logger_s))
+        yield s
+
+
+def stamp_tolerances(stamps: Iterable[Stamp], times: Array) -> float | Array:
     """Per scan of ``times`` (its stamps, s), how far a relation's stamp may be from it:
     a scan whose stamp was rebuilt from a logger stamp of 6 significant digits (Intel's
     "keyframe" scans, tests/data/README.md) within half its last digit, any other within
     ``EXACT_S``."""
     coarse: dict[float, float] = {}
-    for s in scans:
-        if s.host == "keyframe" and s.logger_s:
-            digit = 10.0 ** (math.floor(math.log10(abs(s.logger_s))) - 5)
-            coarse[s.scan.time_s] = 0.5 * digit + EXACT_S
+    for time_s, host, logger_s in stamps:
+        if host == "keyframe" and logger_s:
+            digit = 10.0 ** (math.floor(math.log10(abs(logger_s))) - 5)
+            coarse[time_s] = 0.5 * digit + EXACT_S
     if not coarse:
         return EXACT_S
     return np.array([coarse.get(float(x), EXACT_S) for x in times])
@@ -102,7 +115,7 @@ class Mapped:
 
 
 def map_scans(
-    scans: list[LoggedScan],
+    scans: Iterable[LoggedScan],
     sensor_offset: tuple[float, float],
     *,
     odometry: bool,
@@ -121,8 +134,8 @@ def map_scans(
                  "keyframes": slam.stats.keyframes}  # fmt: skip
         return Mapped(slam.trajectory(), slam.stats.seconds.array()[:, 0], extra, slam.build_map)
     plain = Mapper(sensor_offset=sensor_offset, start=start)
-    poses = [plain.add(s.scan, s.odometry if odometry else None) for s in scans]
-    trajectory = np.column_stack([[s.scan.time_s for s in scans], np.array(poses)])
+    rows = [(s.scan.time_s, *plain.add(s.scan, s.odometry if odometry else None)) for s in scans]
+    trajectory = np.array(rows, dtype=np.float64).reshape(-1, 4)
     return Mapped(trajectory, plain.stats.seconds_array(), {}, lambda: plain.grid)
 
 
@@ -130,8 +143,9 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
     path = DATA / f"{log}-raw.log.gz"
     relations = read_relations(DATA / f"{log}.relations")
     info = detect(path)
-    scans = list(read_log(path))
-    started = time.perf_counter()
+    stamps: list[Stamp] = []
+    started = time.perf_counter()  # the log read as it is mapped, as robotd map reads it
+    scans = stamped(read_log(path), stamps)
     mapped = map_scans(scans, info.sensor_offset, odometry=mode == "odometry", mapper=mapper)
     wall = time.perf_counter() - started
     trajectory, seconds, extra = mapped.trajectory, mapped.seconds, mapped.extra
@@ -141,7 +155,7 @@ def run(log: str, mode: str, mapper: str, pictures: Path | None = None) -> dict[
         pictures.mkdir(parents=True, exist_ok=True)
         path_xy = [(float(x), float(y)) for x, y in trajectory[:, 1:3]]
         (pictures / f"{log}-{mode}-{mapper}.png").write_bytes(png_bytes(mapped.grid(), path_xy))
-    tolerance = stamp_tolerances(scans, trajectory[:, 0])
+    tolerance = stamp_tolerances(stamps, trajectory[:, 0])
     result = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=tolerance)
     exact = score(trajectory[:, 0], trajectory[:, 1:], relations, tolerance_s=EXACT_S)
 

@@ -12,6 +12,7 @@ trajectory.csv (the log's own timestamps, the optimised poses) and summary.json.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import sys
@@ -42,13 +43,16 @@ def map_log(
     """Map ``log`` into ``out_dir``; returns the summary it writes to summary.json."""
     info = detect(log)
     checks = LogChecks()
-    scans = list(checked(read_log(log), checks))
-    if not scans:
+    # Streamed, scan by scan: a log of hours is never held in memory (fr079's 17 minutes
+    # would be 36 MB of arrays).
+    scans = checked(read_log(log), checks)
+    head = next(scans, None)
+    if head is None:
         raise ValueError(
             f"{log}: no scans to map ({checks.read} read, {checks.few_returns} with fewer "
             f"than 10 returns, {checks.time_backwards} stamped before earlier scans)"
         )
-    first = scans[0].reference or (0.0, 0.0, 0.0)
+    first = head.reference or (0.0, 0.0, 0.0)
     grid = GridSettings(resolution_m=resolution_m, field=field)  # type: ignore[arg-type]
     use_graph = loops and graph_available()
     if use_graph:
@@ -59,18 +63,15 @@ def map_log(
         mapper = Mapper(grid, start=first, sensor_offset=info.sensor_offset)
     shown = 0.0
     started = time.perf_counter()
-    for i, logged in enumerate(scans, 1):
+    mapped = 0
+    for mapped, logged in enumerate(itertools.chain([head], scans), 1):
         mapper.add(logged.scan, logged.odometry if odometry else None)
         now = time.monotonic()
-        if progress is not None and (now - shown > 0.2 or i == len(scans)):
+        if progress is not None and now - shown > 0.2:
             shown = now
-            x, y, th = mapper.pose
-            progress.write(
-                f"\r{log.name}: scan {i}/{len(scans)}  x {x:7.2f} m  y {y:7.2f} m"
-                f"  heading {math.degrees(th):7.1f} deg"
-            )
-            progress.flush()
+            _progress(progress, log, mapped, mapper.pose)
     if progress is not None:
+        _progress(progress, log, mapped, mapper.pose)
         progress.write("\n")
     wall = time.perf_counter() - started
     if use_graph:
@@ -98,7 +99,7 @@ def map_log(
         "odometry": odometry,
         "laser_offset_m": list(info.sensor_offset),
         "scans_read": checks.read,
-        "scans_mapped": len(scans),
+        "scans_mapped": mapped,
         "skipped": {
             "few_returns": checks.few_returns,
             "time_backwards": checks.time_backwards,
@@ -119,6 +120,14 @@ def map_log(
     summary["files"] = [str(p) for p in [*written, summary_path]]
     atomic_write(summary_path, (json.dumps(summary, indent=1) + "\n").encode())
     return summary
+
+
+def _progress(out: TextIO, log: Path, mapped: int, pose: tuple[float, float, float]) -> None:
+    x, y, th = pose
+    out.write(
+        f"\r{log.name}: scan {mapped}  x {x:7.2f} m  y {y:7.2f} m  heading {math.degrees(th):7.1f} deg"
+    )
+    out.flush()
 
 
 def progress_stream() -> TextIO | None:

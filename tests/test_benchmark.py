@@ -122,7 +122,7 @@ def test_intel_relations_match_within_each_scans_stamp_precision() -> None:
     times = np.array([s.scan.time_s for s in scans])
     poses = np.array([s.reference for s in scans])
     relations = read_relations(DATA / "intel.relations")
-    tolerance = stamp_tolerances(scans, times)
+    tolerance = stamp_tolerances([(s.scan.time_s, s.host, s.logger_s) for s in scans], times)
     assert score(times, poses, relations, tolerance_s=tolerance).all.relations == 436
     assert score(times, poses, relations, tolerance_s=EXACT_S).all.relations == 307
 
