@@ -197,20 +197,23 @@ class World:
         dx, dy, dz = d[:, 0:1], d[:, 1:2], d[:, 2:3]
         ex, ey = x1 - x0, y1 - y0
         denom = dx * ey - dy * ex
+        # A beam parallel to a wall divides by zero, and a level beam then meets it at
+        # inf * 0 in z: NaN, which ``ok`` leaves out.
         with np.errstate(divide="ignore", invalid="ignore"):
             t = ((x0 - ox) * ey - (y0 - oy) * ex) / denom
             s = ((x0 - ox) * dy - (y0 - oy) * dx) / denom
-        z = oz + t * dz
+            z = oz + t * dz
         ok = (np.abs(denom) > _EPS) & (t > _EPS) & (s >= 0) & (s <= 1) & (z >= z0) & (z <= z1)
         result: Array = np.where(ok, t, np.inf).min(axis=1)
         return result
 
     def _cast_slabs(self, o: Array, d: Array) -> Array:
         xa, xb, ya, yb, zs = (self._s[:, i][None, :] for i in range(5))
+        # A level beam (a URG's) never meets a slab: t is inf or NaN, and so x and y.
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (zs - o[:, 2:3]) / d[:, 2:3]
-        x = o[:, 0:1] + t * d[:, 0:1]
-        y = o[:, 1:2] + t * d[:, 1:2]
+            x = o[:, 0:1] + t * d[:, 0:1]
+            y = o[:, 1:2] + t * d[:, 1:2]
         ok = (t > _EPS) & (x >= xa) & (x <= xb) & (y >= ya) & (y <= yb)
         result: Array = np.where(ok, t, np.inf).min(axis=1)
         return result
