@@ -10,7 +10,8 @@ NODE_STAMP := tests/node/node_modules/.robotd-installed
 
 .PHONY: run test soak lint check bench install clean
 
-$(STAMP): pyproject.toml
+# The C source too: an editable install builds services/mapping/_bilinear.c in place, once.
+$(STAMP): pyproject.toml services/mapping/_bilinear.c
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "robotd needs Python >= 3.11, found " + sys.version.split()[0])'
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
@@ -57,4 +58,4 @@ install:
 	PYTHON=$(PYTHON) sh systemd/install.sh
 
 clean:
-	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info tests/node/node_modules
+	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache *.egg-info tests/node/node_modules services/mapping/_bilinear.*.so build

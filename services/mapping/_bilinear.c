@@ -9,8 +9,9 @@
  * fallback when no C compiler was at hand at install: tests/test_matcher_kernel.py holds
  * the two together). The Levenberg-Marquardt logic stays in Python.
  *
- * The GIL is released over the loop: the daemon's mapping worker matches while the event
- * loop goes on.
+ * The GIL is kept: a call is a few microseconds (682 beams), less than handing the GIL to
+ * another thread and waiting for it back would cost; the event loop still gets it at the
+ * interpreter's switch interval, as it did while numpy matched.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -108,7 +109,6 @@ static PyObject *sums(PyObject *self, PyObject *args) {
         double cost = 0.0, total = 0.0;
         double h00 = 0.0, h01 = 0.0, h02 = 0.0, h11 = 0.0, h12 = 0.0, h22 = 0.0;
         double g0 = 0.0, g1 = 0.0, g2 = 0.0;
-        Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = 0; i < n; i++) {
             const double bu = b[2 * i], bv = b[2 * i + 1];
             const double qu = bu * c - bv * s, qv = bu * s + bv * c; /* rotated, cells */
@@ -141,7 +141,6 @@ static PyObject *sums(PyObject *self, PyObject *args) {
             g1 += j1 * r;
             g2 += j2 * r;
         }
-        Py_END_ALLOW_THREADS
         result = Py_BuildValue("dd(dddddd)(ddd)", cost, n ? total / (double)n : 0.0, h00, h01,
                                h02, h11, h12, h22, g0, g1, g2);
     }
