@@ -37,20 +37,23 @@ def test_the_kernel_is_built_wherever_a_compiler_and_pythons_headers_are() -> No
 
 
 @needs_kernel
+@pytest.mark.parametrize("bicubic", [False, True], ids=["bilinear", "bicubic"])
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
-def test_the_kernels_sums_are_numpys_on_random_maps_and_beams(dtype: type) -> None:
-    """Random maps 2 x 2 to 60 x 60, 0-700 beams, many beyond the map's edge (read as the
-    edge), every heading: the same sums to the last few bits."""
+def test_the_kernels_sums_are_numpys_on_random_maps_and_beams(dtype: type, bicubic: bool) -> None:
+    """Random maps 4 x 4 to 60 x 60, 0-700 beams, many beyond the map's edge (read as the
+    edge), every heading: the same sums to the last few bits, bilinear and bicubic."""
     assert kernel is not None
+    compiled = kernel.sums_bicubic if bicubic else kernel.sums
+    sample = matcher._sample_bicubic if bicubic else matcher._sample
     rng = np.random.default_rng(11)
     for trial in range(300):
-        rows, cols = (int(v) for v in rng.integers(2, 60, 2))
+        rows, cols = (int(v) for v in rng.integers(4, 60, 2))
         field: np.ndarray = rng.random((rows, cols)).astype(dtype)
         beams = rng.normal(0.0, 30.0, (int(rng.integers(0, 700)), 2))
         c, s = math.cos(trial), math.sin(trial)
         shift_u, shift_v, scale = rng.normal(20, 20), rng.normal(20, 20), rng.uniform(5, 50)
-        got = _flat(kernel.sums(field, beams, c, s, shift_u, shift_v, scale))
-        want = _flat(matcher._sums_numpy(field, beams, c, s, shift_u, shift_v, scale))
+        got = _flat(compiled(field, beams, c, s, shift_u, shift_v, scale))
+        want = _flat(matcher._sums_numpy(field, beams, c, s, shift_u, shift_v, scale, sample))
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
 
 
@@ -62,6 +65,8 @@ def test_the_kernel_names_what_it_cannot_read() -> None:
         kernel.sums(np.zeros((4, 4), dtype=np.int32), beams, 1.0, 0.0, 0.0, 0.0, 1.0)
     with pytest.raises(ValueError, match="field: expected a 2-D grid"):
         kernel.sums(np.zeros(16, dtype=np.float32), beams, 1.0, 0.0, 0.0, 0.0, 1.0)
+    with pytest.raises(ValueError, match="at least 4 x 4"):
+        kernel.sums_bicubic(np.zeros((3, 8)), beams, 1.0, 0.0, 0.0, 0.0, 1.0)
     with pytest.raises(ValueError, match=r"beams: expected \(N, 2\) float64"):
         kernel.sums(np.zeros((4, 4)), np.zeros((4, 3)), 1.0, 0.0, 0.0, 0.0, 1.0)
     with pytest.raises(ValueError, match="contiguous"):

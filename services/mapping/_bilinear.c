@@ -58,10 +58,23 @@ static const char sums_doc[] =
     "(h00, h01, h02, h11, h12, h22); g: J^T r, with J's rows d/dx and d/dy (scale: cells\n"
     "per metre) and d/dtheta.";
 
-static PyObject *sums(PyObject *self, PyObject *args) {
+/* Catmull-Rom weights of the four taps at -1, 0, 1, 2 for fraction t, and their
+ * derivatives in t (matcher.py's _catmull_rom, written out). */
+static inline void catmull_rom(double t, double w[4], double d[4]) {
+    const double t2 = t * t, t3 = t2 * t;
+    w[0] = 0.5 * (-t + 2.0 * t2 - t3);
+    w[1] = 0.5 * (2.0 - 5.0 * t2 + 3.0 * t3);
+    w[2] = 0.5 * (t + 4.0 * t2 - 3.0 * t3);
+    w[3] = 0.5 * (-t2 + t3);
+    d[0] = 0.5 * (-1.0 + 4.0 * t - 3.0 * t2);
+    d[1] = 0.5 * (-10.0 * t + 9.0 * t2);
+    d[2] = 0.5 * (1.0 + 8.0 * t - 9.0 * t2);
+    d[3] = 0.5 * (-2.0 * t + 3.0 * t2);
+}
+
+static PyObject *accumulate(PyObject *args, int cubic) {
     PyObject *field_obj, *beams_obj;
     double c, s, shift_u, shift_v, scale;
-    (void)self;
     if (!PyArg_ParseTuple(args, "OOddddd", &field_obj, &beams_obj, &c, &s, &shift_u, &shift_v,
                           &scale))
         return NULL;
@@ -88,8 +101,9 @@ static PyObject *sums(PyObject *self, PyObject *args) {
                      format);
         goto done;
     }
-    if (field.ndim != 2 || field.shape[0] < 2 || field.shape[1] < 2) {
-        PyErr_SetString(PyExc_ValueError, "field: expected a 2-D grid of at least 2 x 2");
+    if (field.ndim != 2 || field.shape[0] < 2 + 2 * cubic || field.shape[1] < 2 + 2 * cubic) {
+        PyErr_SetString(PyExc_ValueError, cubic ? "field: expected a 2-D grid of at least 4 x 4"
+                                                : "field: expected a 2-D grid of at least 2 x 2");
         goto done;
     }
     const char *bformat = beams.format ? beams.format : "B";
@@ -104,8 +118,11 @@ static PyObject *sums(PyObject *self, PyObject *args) {
         const Py_ssize_t n = beams.shape[0];
         const double *b = (const double *)beams.buf;
         const void *data = field.buf;
-        /* The last coordinates a lookup may start from: just inside the last cell. */
-        const double last_u = (double)cols - 1.000001, last_v = (double)rows - 1.000001;
+        /* The coordinates a lookup may start from: bilinear, from the first cell to just
+         * inside the last; bicubic, one cell in from each edge (its 4 x 4 taps). */
+        const double first = cubic ? 1.0 : 0.0;
+        const double last_u = (double)cols - (cubic ? 2.000001 : 1.000001);
+        const double last_v = (double)rows - (cubic ? 2.000001 : 1.000001);
         double cost = 0.0, total = 0.0;
         double h00 = 0.0, h01 = 0.0, h02 = 0.0, h11 = 0.0, h12 = 0.0, h22 = 0.0;
         double g0 = 0.0, g1 = 0.0, g2 = 0.0;
@@ -114,19 +131,39 @@ static PyObject *sums(PyObject *self, PyObject *args) {
             const double qu = bu * c - bv * s, qv = bu * s + bv * c; /* rotated, cells */
             double u = qu + shift_u, v = qv + shift_v;
             /* Beyond the edge reads the edge (fmax/fmin also turn a NaN into the edge). */
-            u = fmin(fmax(u, 0.0), last_u);
-            v = fmin(fmax(v, 0.0), last_v);
+            u = fmin(fmax(u, first), last_u);
+            v = fmin(fmax(v, first), last_v);
             const Py_ssize_t cu = (Py_ssize_t)u, cv = (Py_ssize_t)v;
             const double fu = u - (double)cu, fv = v - (double)cv;
-            const Py_ssize_t at = cv * cols + cu;
-            const double m00 = cell_at(data, kind, at), m01 = cell_at(data, kind, at + 1);
-            const double m10 = cell_at(data, kind, at + cols);
-            const double m11 = cell_at(data, kind, at + cols + 1);
-            const double d_top = m01 - m00, d_bottom = m11 - m10;
-            const double top = m00 + fu * d_top;
-            const double dv = (m10 + fu * d_bottom) - top;
-            const double m = top + fv * dv;
-            const double du = d_top + fv * (d_bottom - d_top);
+            double m, du, dv;
+            if (cubic) {
+                double wu[4], wdu[4], wv[4], wdv[4];
+                catmull_rom(fu, wu, wdu);
+                catmull_rom(fv, wv, wdv);
+                const Py_ssize_t base = (cv - 1) * cols + (cu - 1);
+                m = du = dv = 0.0;
+                for (int row = 0; row < 4; row++) {
+                    double along = 0.0, along_du = 0.0;
+                    for (int col = 0; col < 4; col++) {
+                        const double cell = cell_at(data, kind, base + row * cols + col);
+                        along += cell * wu[col];
+                        along_du += cell * wdu[col];
+                    }
+                    m += wv[row] * along;
+                    du += wv[row] * along_du;
+                    dv += wdv[row] * along;
+                }
+            } else {
+                const Py_ssize_t at = cv * cols + cu;
+                const double m00 = cell_at(data, kind, at), m01 = cell_at(data, kind, at + 1);
+                const double m10 = cell_at(data, kind, at + cols);
+                const double m11 = cell_at(data, kind, at + cols + 1);
+                const double d_top = m01 - m00, d_bottom = m11 - m10;
+                const double top = m00 + fu * d_top;
+                dv = (m10 + fu * d_bottom) - top;
+                m = top + fv * dv;
+                du = d_top + fv * (d_bottom - d_top);
+            }
             const double r = 1.0 - m;
             const double j0 = du * scale, j1 = dv * scale, j2 = dv * qu - du * qv;
             cost += r * r;
@@ -150,8 +187,24 @@ done:
     return result;
 }
 
+static PyObject *sums(PyObject *self, PyObject *args) {
+    (void)self;
+    return accumulate(args, 0);
+}
+
+static const char sums_bicubic_doc[] =
+    "sums_bicubic(field, beams, cos, sin, shift_u, shift_v, scale) -> (cost, mean, h, g)\n\n"
+    "As sums, with M the Catmull-Rom bicubic interpolation over the 4 x 4 nearest cells\n"
+    "(lookups clamped one cell in from the edge; the field at least 4 x 4).";
+
+static PyObject *sums_bicubic(PyObject *self, PyObject *args) {
+    (void)self;
+    return accumulate(args, 1);
+}
+
 static PyMethodDef methods[] = {
     {"sums", sums, METH_VARARGS, sums_doc},
+    {"sums_bicubic", sums_bicubic, METH_VARARGS, sums_bicubic_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -298,7 +298,9 @@ class ScanMatcher:
             # Coarse levels see blocks of 2^level cells: every 2^level-th beam is enough.
             scale = 1.0 / cell  # cells per metre at this level
             sub = pts[:: 1 << level] * scale  # beams in cells, base frame
-            kernel = _bilinear.sums if _bilinear is not None and sample is _sample else None
+            kernel = None
+            if _bilinear is not None:
+                kernel = _bilinear.sums if sample is _sample else _bilinear.sums_bicubic
             # Levenberg-Marquardt on Hector's cost: a step that raises the cost is undone
             # and retried with more damping, so a weak, young map cannot throw the pose
             # metres away; translation steps are also held to one cell of the level.
