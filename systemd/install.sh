@@ -34,6 +34,13 @@ if [ "${SKIP_VENV:-0}" != 1 ]; then
     "$python" -m venv --system-site-packages "$root/opt/robotd/venv"
     "$root/opt/robotd/venv/bin/pip" install --quiet --upgrade pip
     "$root/opt/robotd/venv/bin/pip" install --quiet "$here[pi,slam,fleet]"
+    # The scan matcher's C sums are an optional extension: without a compiler the install
+    # goes on (pip --quiet says nothing), and robotd maps in numpy, three times slower.
+    if ! "$root/opt/robotd/venv/bin/python" -c "import services.mapping._bilinear" 2>/dev/null; then
+        echo "robotd install: the scan matcher's C sums were not built (no C compiler or Python" \
+            "headers): it will run in numpy, about three times slower." \
+            "sudo apt install build-essential python3-dev, then install again." >&2
+    fi
 fi
 install -m 644 "$here/README.md" "$root/opt/robotd/README.md"
 

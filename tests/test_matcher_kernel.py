@@ -99,3 +99,21 @@ def test_a_scan_maps_to_the_same_pose_with_the_kernel_and_with_numpy(
     np.testing.assert_allclose(poses(), compiled, rtol=0, atol=1e-9)
     moved = np.hypot(*(compiled[-1, :2] - compiled[0, :2]))
     assert 0.5 < moved < 0.65  # it did map the drive (0.58 m)
+
+
+def test_the_daemon_says_when_the_matcher_runs_in_numpy(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """An operator on a Pi that had no compiler at install sees why mapping is slow."""
+    import logging
+
+    from services.mapping.live import LiveMapping
+    from services.workers import DeviceWorker
+
+    with caplog.at_level(logging.WARNING, logger="robotd.daemon"):
+        LiveMapping(DeviceWorker("mapping", inline=True), (0.0, 0.0))
+        assert "numpy" not in caplog.text or kernel is None
+        monkeypatch.setattr(matcher, "_bilinear", None)
+        LiveMapping(DeviceWorker("mapping", inline=True), (0.0, 0.0))
+    assert "the scan matcher runs in numpy" in caplog.text
+    assert "build-essential python3-dev" in caplog.text

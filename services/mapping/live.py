@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 from drivers.errors import SensorError
 from drivers.urg import SensorClock, Urg04lx
+from services.mapping import matcher
 from services.mapping.files import occupancy_percent
 from services.mapping.grid import OccupancyGrid
 from services.mapping.mapper import Pose, Scan
@@ -81,6 +82,12 @@ class LiveMapping:
         self.stations = StationMapper(graph=station_graph)
         #: The 2D map of the URG-04LX, matched with every scan (when there is one).
         self.urg = RobotScanMapper(urg_offset_m, loops=loops)
+        if not matcher.compiled():
+            log.warning(
+                "mapping: the scan matcher runs in numpy, about three times slower: its C sums "
+                "were not built at install (sudo apt install build-essential python3-dev, "
+                "then install robotd again)"
+            )
         self.urg_failures = 0
         self.recorder: RawRecorder = NullRecorder()
         self.stream: MapSink | None = None

@@ -33,6 +33,11 @@ except ImportError:  # pragma: no cover - the build needs gcc and Python's heade
     _bilinear = None  # type: ignore[assignment]
 
 
+def compiled() -> bool:
+    """Whether the matcher's sums run compiled (``_bilinear.c`` was built at install)."""
+    return _bilinear is not None
+
+
 class MatchField(Protocol):
     """What the matcher reads of a map: an :class:`~services.mapping.grid.OccupancyGrid`,
     or a finished submap's frozen copy of its matching pyramid."""
