@@ -68,20 +68,27 @@ class LogInfo:
 def detect(path: Path) -> LogInfo:
     """Which format ``path`` is, from its name, and where its lidar sits on the robot;
     raises LogFormatError."""
+    if _kind(path) == "carmen":
+        return LogInfo("carmen", (_carmen_laser_offset(path), 0.0))
+    return LogInfo("breezyslam", (BREEZY_LASER_OFFSET_M, 0.0))
+
+
+def _kind(path: Path) -> str:
+    """The format of ``path``, "carmen" or "breezyslam", from its name; raises LogFormatError."""
     name = path.name
     if name.endswith((".log", ".log.gz", ".clf", ".clf.gz")):
-        return LogInfo("carmen", (_carmen_laser_offset(path), 0.0))
+        return "carmen"
     if name.endswith(".dat"):
-        return LogInfo("breezyslam", (BREEZY_LASER_OFFSET_M, 0.0))
+        return "breezyslam"
     raise LogFormatError(f"{path}: unknown log format (expected .dat, .log or .log.gz)")
 
 
 def read_log(path: Path) -> Iterator[LoggedScan]:
     """Scans of a BreezySLAM or CARMEN log, in file order."""
-    info = detect(path)
+    kind = _kind(path)  # the name alone: the lidar's place is detect()'s, read once
     if path.exists() and not path.is_file():  # a FIFO would block, a directory cannot be read
         raise LogFormatError(f"{path}: not a regular file")
-    if info.kind == "carmen":
+    if kind == "carmen":
         return read_carmen(path)
     return read_breezyslam(path)
 
