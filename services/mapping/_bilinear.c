@@ -38,6 +38,12 @@ static double half_to_double(uint16_t h) {
 
 typedef enum { FIELD_F16, FIELD_F32, FIELD_F64 } field_kind;
 
+/* A buffer's struct format without its byte-order mark ("<f" is "f"; none is "B"). */
+static const char *bare_format(const Py_buffer *view) {
+    const char *format = view->format ? view->format : "B";
+    return (*format == '<' || *format == '=' || *format == '@') ? format + 1 : format;
+}
+
 static inline double cell_at(const void *data, field_kind kind, Py_ssize_t index) {
     switch (kind) {
     case FIELD_F16:
@@ -87,9 +93,7 @@ static PyObject *accumulate(PyObject *args, int cubic) {
     }
     PyObject *result = NULL;
     field_kind kind;
-    const char *format = field.format ? field.format : "B";
-    if (*format == '<' || *format == '=' || *format == '@')
-        format++;
+    const char *format = bare_format(&field);
     if (strcmp(format, "e") == 0 && field.itemsize == 2)
         kind = FIELD_F16;
     else if (strcmp(format, "f") == 0 && field.itemsize == 4)
@@ -106,10 +110,7 @@ static PyObject *accumulate(PyObject *args, int cubic) {
                                                 : "field: expected a 2-D grid of at least 2 x 2");
         goto done;
     }
-    const char *bformat = beams.format ? beams.format : "B";
-    if (*bformat == '<' || *bformat == '=' || *bformat == '@')
-        bformat++;
-    if (strcmp(bformat, "d") != 0 || beams.ndim != 2 || beams.shape[1] != 2) {
+    if (strcmp(bare_format(&beams), "d") != 0 || beams.ndim != 2 || beams.shape[1] != 2) {
         PyErr_SetString(PyExc_ValueError, "beams: expected (N, 2) float64");
         goto done;
     }
