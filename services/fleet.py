@@ -41,8 +41,11 @@ NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 QUEUE_MESSAGES = 2000
 #: The most often each of these goes to the base station, seconds of the robot's clock. The
 #: stream sends a URG's map every second: 100 kB/s for a 24 x 13 m map at 4 cm, where a
-#: base station merging maps needs one every few seconds (measured in bench/fleet.py).
-THROTTLE_S = {"/robotd/map": 5.0, "/robotd/map_path": 5.0, "/robotd/camera": 1.0}
+#: base station merging maps needs one every few seconds (measured in bench/fleet.py). A
+#: URG scan is 5.5 kB (682 ranges as doubles): every one, at 10 Hz, would be 55 kB/s.
+THROTTLE_S = {
+    "/robotd/map": 5.0, "/robotd/map_path": 5.0, "/robotd/camera": 1.0, "/robotd/scan": 1.0
+}  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ topic                       schema                  what
 ``/robotd/map``             foxglove.Grid           the 2D occupancy map (0-100, 255 unknown)
 ``/robotd/map_pose``        foxglove.PoseInFrame    the robot's pose on that map
 ``/robotd/map_path``        foxglove.PosesInFrame   the map's path (the pose graph's, optimised)
+``/robotd/scan``            foxglove.LaserScan      each URG scan the map takes in, at its map pose
 ==========================  ======================  =========================================
 
 The SDK copies each message into a bounded per-viewer outbox (``[stream] backlog_messages``)
@@ -51,6 +52,7 @@ from foxglove.channels import (
     CompressedImageChannel,
     FrameTransformsChannel,
     GridChannel,
+    LaserScanChannel,
     LocationFixChannel,
     LogChannel,
     PointCloudChannel,
@@ -61,6 +63,7 @@ from foxglove.messages import (
     CompressedImage,
     FrameTransform,
     FrameTransforms,
+    LaserScan,
     LocationFix,
     Log,
     LogLevel,
@@ -166,6 +169,7 @@ class LiveStream:
         self.map = GridChannel("/robotd/map", context=ctx)
         self.map_pose = PoseInFrameChannel("/robotd/map_pose", context=ctx)
         self.map_path = PosesInFrameChannel("/robotd/map_path", context=ctx)
+        self.scan = LaserScanChannel("/robotd/scan", context=ctx)
         self.status = foxglove.Channel("/robotd/status", schema=STATUS_SCHEMA, context=ctx)
         self.handler = _LogQueue()
         logging.getLogger().addHandler(self.handler)
@@ -248,6 +252,32 @@ class LiveStream:
                 timestamp=_stamp(stamp_ns),
                 frame_id="world",
                 poses=[_planar_pose(*p) for p in poses],
+            ),
+            log_time=stamp_ns,
+        )
+
+    def publish_scan(
+        self,
+        ranges_m: Sequence[float],
+        first_rad: float,
+        last_rad: float,
+        sensor: tuple[float, float, float],
+        stamp_ns: int,
+    ) -> None:
+        """A URG scan as foxglove.LaserScan in frame ``world``: ``ranges_m`` (NaN where a
+        beam had no return) at equal steps from ``first_rad`` to ``last_rad``, from the
+        URG at ``sensor`` (x, y metres, yaw rad: where the map placed it when the scan was
+        taken), stamped at ``stamp_ns`` (monotonic, the scan's time)."""
+        stamp_ns = self.time.epoch_ns(stamp_ns)
+        self._send(
+            self.scan,
+            LaserScan(
+                timestamp=_stamp(stamp_ns),
+                frame_id="world",
+                pose=_planar_pose(*sensor),
+                start_angle=first_rad,
+                end_angle=last_rad,
+                ranges=list(ranges_m),
             ),
             log_time=stamp_ns,
         )

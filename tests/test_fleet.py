@@ -10,6 +10,7 @@ import socket
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -25,6 +26,21 @@ from tests.helpers import free_port, node_check, wait_for
 pytestmark = pytest.mark.xdist_group("fleet")
 
 
+def recorded_scans(path: Path) -> list[tuple[int, float, float]]:
+    """Each /r1/scan in a site MCAP, decoded with the schema recorded beside it: the
+    number of ranges and where the scan was taken (x, y)."""
+    from google.protobuf import descriptor_pb2, message_factory
+
+    out = []
+    with path.open("rb") as f:
+        for schema, _channel, message in make_reader(f).iter_messages(topics=["/r1/scan"]):
+            assert schema is not None and schema.name == "foxglove.LaserScan"
+            files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+            scan: Any = message_factory.GetMessages(files)[schema.name].FromString(message.data)
+            out.append((len(scan.ranges), scan.pose.position.x, scan.pose.position.y))
+    return out
+
+
 def test_a_base_station_that_starts_late_catches_up_and_serves_one_foxglove_view(
     tmp_path: Path,
 ) -> None:
@@ -36,6 +52,7 @@ def test_a_base_station_that_starts_late_catches_up_and_serves_one_foxglove_view
         for i in range(20):
             stream.publish_pose(Pose(i * 100_000_000, 0.1 * i, 0.0, 0.0))
         stream.publish_status({"station": 1, "steps": 3}, 0)
+        stream.publish_scan([1.0, float("nan"), 2.0], -0.5, 0.5, (1.0, 2.0, 0.3), 0)
         assert wait_for(lambda: link.sent == link.offered)
         base = BaseStation("test", listen=(endpoint,), port=0, record=tmp_path / "site.mcap")
         # Its history: every pose sent before it was up, from the robot's cache.
@@ -72,6 +89,8 @@ def test_a_base_station_that_starts_late_catches_up_and_serves_one_foxglove_view
     assert seen["latency"]["count"] == sum(t["count"] for t in topics.values()), seen
     assert not seen.get("errors"), seen
     assert "/r1/tf" in topics
+    assert topics["/r1/scan"]["schema"] == "foxglove.LaserScan", topics
+    assert recorded_scans(tmp_path / "site.mcap") == [(3, 1.0, 2.0)]
     recorded = node_check("mcap_indexed.mjs", str(tmp_path / "site.mcap"))
     assert recorded["topics"]["/r1/pose"] >= 21, recorded
     assert recorded["topics"]["/r1/status"] == 1

@@ -51,6 +51,7 @@ class Sink:
     def __init__(self, stream: LiveStream) -> None:
         self.stream = stream
         self.sent: list[tuple[str, int]] = []
+        self.scans: list[tuple[int, Any]] = []
 
     def publish_map(
         self, cells: Any, origin: Any, resolution: float, pose: Any, stamp: int
@@ -61,6 +62,12 @@ class Sink:
     def publish_map_path(self, poses: Any, stamp_ns: int) -> None:
         self.stream.publish_map_path(poses, stamp_ns)
         self.sent.append(("path", len(poses)))
+
+    def publish_scan(
+        self, ranges: Any, first: float, last: float, sensor: Any, stamp_ns: int
+    ) -> None:
+        self.stream.publish_scan(ranges, first, last, sensor, stamp_ns)
+        self.scans.append((stamp_ns, sensor))
 
 
 def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishing(
@@ -134,6 +141,14 @@ def test_a_loop_closure_runs_on_the_mapping_worker_while_the_loop_keeps_publishi
     paths = [n for what, n in sink.sent if what == "path"]
     assert paths == sorted(paths) and paths[-1] <= len(scans) - 1, paths
     assert any(n % 10 != 1 for n in paths), paths
+    # Every scan the map took in went to the viewers, at the scan's time and where the map
+    # put the URG (the poses given are the truth: within centimetres of it); the first
+    # scans, before the heading held, did not.
+    taken = {round(scan.time_s * 1e9): pose for scan, pose in scans}
+    assert len(scans) - 10 <= len(sink.scans) < len(scans), (len(sink.scans), len(scans))
+    for stamp, sensor in sink.scans:
+        truth = taken[stamp]
+        assert math.hypot(sensor[0] - truth[0], sensor[1] - truth[1]) < 0.05, (stamp, sensor)
     x, y, yaw = slam.pose
     end = scans[-1][1]
     assert math.hypot(x - end[0], y - end[1]) < 0.05

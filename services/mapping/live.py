@@ -24,12 +24,14 @@ import math
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+import numpy as np
+
 from drivers.errors import SensorError
 from drivers.urg import SensorClock, Urg04lx
 from services.mapping import matcher
 from services.mapping.files import occupancy_percent
 from services.mapping.grid import OccupancyGrid
-from services.mapping.mapper import Pose, Scan
+from services.mapping.mapper import Pose, Scan, compose
 from services.mapping.onboard import RobotScanMapper, StationMapper, trajectory_rows
 from services.messages import SweepPoint
 from services.pose import PoseService
@@ -57,6 +59,15 @@ class MapSink(Protocol):
     ) -> None: ...
 
     def publish_map_path(self, poses: Sequence[Pose], stamp_ns: int) -> None: ...
+
+    def publish_scan(
+        self,
+        ranges_m: Sequence[float],
+        first_rad: float,
+        last_rad: float,
+        sensor: Pose,
+        stamp_ns: int,
+    ) -> None: ...
 
 
 class LiveMapping:
@@ -157,6 +168,13 @@ class LiveMapping:
         the worker), then the due loop search as a call of its own; the map and its path
         to the viewers once a second, and at once after a closure. The scan's map pose."""
         corrected = await self.worker.call(self.urg.add, scan, odometry)
+        if self.stream is not None and self.urg.mapped:
+            # What the map took in, where it put it: a viewer sees the scan on the map, and
+            # a base station the walls it is made of (services/fleet.py sends it at 1 Hz).
+            ranges = np.where(scan.valid(), scan.ranges_m, np.nan)
+            sensor = compose(corrected, (*self.urg.sensor_offset, 0.0))
+            first, last = float(scan.angles_rad[0]), float(scan.angles_rad[-1])
+            self.stream.publish_scan(ranges.tolist(), first, last, sensor, round(scan.time_s * 1e9))
         if self.urg.loop_due:
             stats = await self.worker.call(self._close_loops)
             if stats is not None:

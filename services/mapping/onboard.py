@@ -197,6 +197,8 @@ class RobotScanMapper:
         self._young_until = self.young_scans
         self._young = ScanMatcher(URG_YOUNG_MATCH)
         self._mapped = ScanMatcher(URG_MATCH)
+        #: Whether the last scan given to :meth:`add` went into the map (not while turning).
+        self.mapped = False
 
     @property
     def pose(self) -> Pose | None:
@@ -220,6 +222,7 @@ class RobotScanMapper:
 
     def add(self, scan: Scan, pose: Pose) -> Pose:
         """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
+        self.mapped = False
         still = self.last_pose is not None and abs(
             math.remainder(pose[2] - self.last_pose[2], math.tau)
         ) <= math.radians(self.max_turn_deg)
@@ -283,4 +286,5 @@ class RobotScanMapper:
         # standing in a cluttered room left its hold after four scans and matched 0.6
         # degrees off).
         heading = None if odometry is None else pose[2]
+        self.mapped = not turning and bool(np.any(scan.valid()))
         return self.mapper.add(scan, odometry, insert=not turning, heading=heading)
