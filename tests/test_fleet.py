@@ -10,7 +10,6 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -22,6 +21,7 @@ from services.fleet import QUEUE_MESSAGES, FleetLink, FleetSettings, fleet_topic
 from services.odometry import Pose
 from tests.helpers import fleet_robot as robot
 from tests.helpers import free_port, node_check, wait_for
+from tests.viewer import protobuf_class
 
 pytestmark = pytest.mark.xdist_group("fleet")
 
@@ -29,14 +29,11 @@ pytestmark = pytest.mark.xdist_group("fleet")
 def recorded_scans(path: Path) -> list[tuple[int, float, float]]:
     """Each /r1/scan in a site MCAP, decoded with the schema recorded beside it: the
     number of ranges and where the scan was taken (x, y)."""
-    from google.protobuf import descriptor_pb2, message_factory
-
     out = []
     with path.open("rb") as f:
         for schema, _channel, message in make_reader(f).iter_messages(topics=["/r1/scan"]):
             assert schema is not None and schema.name == "foxglove.LaserScan"
-            files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
-            scan: Any = message_factory.GetMessages(files)[schema.name].FromString(message.data)
+            scan = protobuf_class(schema.data, schema.name).FromString(message.data)
             out.append((len(scan.ranges), scan.pose.position.x, scan.pose.position.y))
     return out
 

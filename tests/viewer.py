@@ -23,9 +23,15 @@ _MESSAGE_DATA = 0x01
 
 def protobuf_decoder(schema_b64: str, name: str) -> Any:
     """The protobuf message class for an advertised schema (a base64 FileDescriptorSet)."""
+    return protobuf_class(base64.b64decode(schema_b64), name)
+
+
+def protobuf_class(schema: bytes, name: str) -> Any:
+    """The protobuf message class ``name`` of a serialised FileDescriptorSet (an advertised
+    schema, decoded, or an MCAP file's recorded one)."""
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema)
     pool = descriptor_pool.DescriptorPool()
     for file in files.file:
         pool.Add(file)
