@@ -14,6 +14,7 @@ from bench import drift, drift_worlds
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.mapper import EVERY_SCAN, Mapper, Scan, compose, relative
+from services.mapping.onboard import RobotScanMapper
 
 POSE = (1.6, 1.2, math.radians(15.0))
 
@@ -117,3 +118,23 @@ def test_the_room_with_its_start_moved_a_quarter_cell_holds_too() -> None:
     assert r.max_abs_dxy_m <= 0.01 and r.max_abs_dtheta_deg <= 0.05, r.series
     dx, dy, dth = r.mean_last_10s
     assert math.hypot(dx, dy) <= 0.005 and abs(dth) <= 0.02
+
+
+def test_a_robot_creeping_along_a_corridor_moves_with_its_map() -> None:
+    # 1 cm a scan (10 cm/s) north up a strip of the hall, whose side walls run the same
+    # way: most ranges are the same a second apart, so the scans alone would call the
+    # robot standing. The wheels' motion over that second says it moves. It was taken as
+    # standing every other scan (75 of 149), and its map moved half as far (0.7 m short).
+    world = scenario("hall", 0).world
+    angles = urg_angles()
+    robot = RobotScanMapper()  # the daemon's URG mapper, given the odometry + compass pose
+    standing = 0
+    for k in range(-10, 150):
+        north = 0.01 * max(k, 0)
+        scan = Scan(SimScanner(world, (2.5, 10.0 + north, math.pi / 2), 0.8,
+                               seed=100 + k).scan_mm(0.0) / 1000.0, angles, 0.1 * k)  # fmt: skip
+        got = robot.add(scan, (0.0, north, math.pi / 2))
+        assert isinstance(robot.mapper, Mapper) or k < 0  # no loop closing asked for
+        standing += k > 0 and isinstance(robot.mapper, Mapper) and robot.mapper.standing
+    assert abs(got[1] - north) < 0.005 and abs(got[0]) < 0.005, got
+    assert standing <= 2, standing

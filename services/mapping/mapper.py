@@ -94,7 +94,8 @@ class StillSettings:
 
     Adding every scan at its matched pose feeds each match's small bias back into the map
     that the next scan is matched against, and a static pose walks (Toda's experiments
-    measure that loop). Two rules break it (docs/mapping.md has the figures):
+    measure that loop). Two rules break it (docs/mapping.md has the figures), and a third
+    keeps a creeping robot from being taken for a standing one:
 
     * **Keyframes.** While the matched pose stays within ``still_m`` / ``still_deg`` of the
       last keyframe, a scan goes into the map at the keyframe's pose (it sharpens the map;
@@ -104,10 +105,22 @@ class StillSettings:
       ``changed_fraction`` of the returns seen in both differ by more than three sigma,
       sigma = max(``noise_m``, ``noise_fraction`` x range)) was taken standing still; the
       robot stands while its scans match the one it stopped at and, with odometry, the
-      wheels' summed motion stays within the still limits. Standing, the prediction is no
-      motion, each match is pulled toward it (``hold_weight_*``, per m^2 and rad^2 per beam:
-      40 and 160 squared), and the pose is the average of the last ``average_scans``
-      matches. A person walking past in a sparse hall changes about a fifth of the returns.
+      wheels' summed motion since it stopped stays within the still limits. Standing, the
+      prediction is no motion, each match is pulled toward it (``hold_weight_*``, per m^2
+      and rad^2 per beam: 40 and 160 squared), and the pose is the average of the last
+      ``average_scans`` matches. A person walking past in a sparse hall changes about a
+      fifth of the returns.
+    * **Creeping** (``creep``). Along a corridor most ranges stay the same a second apart
+      while the robot drives, and the wheels' sum since the stop restarts each time the
+      hold ends: a robot creeping at 1 cm a scan was taken as standing every other scan,
+      and its map moved half as far (0.18 m short after 1.5 m; tests/test_standing.py).
+      With ``creep``, the wheels' motion over the last ``window_s`` must stay within the
+      still limits too, a scan goes in at the keyframe's pose only while the robot stands
+      (at 1 cm a scan every other scan went in 1 cm behind), and the prediction leaving a
+      stand is the wheels' whole motion since the stop, not the last scan's step. On for
+      the URG on the robot (``URG_STILL``, services/mapping/onboard.py); off for logs,
+      where it changes nothing on fr079 but Intel's merged log, mapped from six starts,
+      folded at three of them instead of one (docs/mapping.md).
     """
 
     still_m: float = 0.01
@@ -119,6 +132,7 @@ class StillSettings:
     changed_fraction: float = 0.3
     window_s: float = 1.0
     average_scans: int = 100
+    creep: bool = False
 
 
 #: Toda's update, which the paper measures: every scan into the map at its matched pose, no
@@ -165,6 +179,8 @@ class Mapper:
         self._reference: Array | None = None
         self._standing_scans = 0
         self._odometry_standing: Pose = (0.0, 0.0, 0.0)
+        #: The wheels' increments of the last ``window_s`` (time_s, increment).
+        self._odometry_recent: deque[tuple[float, Pose]] = deque(maxlen=32)
         #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
@@ -195,8 +211,24 @@ class Mapper:
             # (summed: a slow creep adds up) to stay within the still limits.
             moved = compose(self._odometry_standing, odometry) if self.standing else odometry
             wheels_still = self._within(moved, self.still.still_m, self.still.still_deg)
+            recent = self._odometry_recent
+            recent.append((scan.time_s, odometry))
+            while recent and recent[0][0] <= scan.time_s - self.still.window_s:
+                recent.popleft()
+            window: Pose = (0.0, 0.0, 0.0)
+            for _, step in recent:
+                window = compose(window, step)
+            wheels_still = wheels_still and (
+                not self.still.creep
+                or self._within(window, self.still.still_m, self.still.still_deg)
+            )
             self._odometry_standing = moved if wheels_still else (0.0, 0.0, 0.0)
         still = unchanged and wheels_still
+        if self.still.creep and self.standing and not still and odometry is not None:
+            # Leaving: the wheels' motion since the robot stopped, not only this scan's. The
+            # pose was held at the stop while they crept up to the still limits, and the
+            # guess from the last scan's step alone left that creep out of the map.
+            odometry = moved
         # A robot that stands is compared with the scan it stopped at until it moves.
         self._reference = reference if still else None
         return self.add_points(
@@ -328,7 +360,7 @@ class Mapper:
             self.keyframe = self.pose
             return self.pose
         moved, st = relative(self.keyframe, self.pose), self.still
-        if self._within(moved, st.still_m, st.still_deg):
+        if (self.standing or not st.creep) and self._within(moved, st.still_m, st.still_deg):
             return self.keyframe
         self.keyframe = self.pose
         return self.pose

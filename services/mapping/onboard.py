@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.mapper import Mapper, Pose, Scan, relative
+from services.mapping.mapper import Mapper, Pose, Scan, StillSettings, relative
 from services.mapping.matcher import MatchSettings, ScanMatcher
 from services.mapping.wheels import WheelSettings
 
@@ -50,6 +50,10 @@ URG_YOUNG_MATCH = dataclasses.replace(URG_MATCH, prior_weight_theta=6400.0)
 #: The URG's map publishes its walls where its beams end most (``wall_peak``, see
 #: services/mapping/grid.py): the room's URG map 70 -> 97 % of wall cells within 6 cm.
 URG_GRID = GridSettings(wall_peak=0.2)
+#: A robot that creeps is not taken for one standing (``StillSettings.creep``): the
+#: simulated hall's strips, five robots at seeds 0-3, their own maps within 6 cm 88.2-99.9 %
+#: -> 96.4-100 %, and placed at their true starts 92.4-97.4 % -> 95.5-97.9 % (docs/fleet.md).
+URG_STILL = StillSettings(creep=True)
 
 
 def graph_available() -> bool:
@@ -241,10 +245,11 @@ class RobotScanMapper:
                     URG_GRID, match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
                     wheels=ROBOT_WHEELS, defer_loops=True,
                 )  # fmt: skip
+                self.mapper.front.still = URG_STILL  # before its first scan, as Mapper's
             else:
                 self.mapper = Mapper(
                     URG_GRID, match=URG_YOUNG_MATCH, start=pose, sensor_offset=self.sensor_offset,
-                    wheels=ROBOT_WHEELS,
+                    wheels=ROBOT_WHEELS, still=URG_STILL,
                 )  # fmt: skip
             odometry = None
         else:
