@@ -179,7 +179,7 @@ class Mapper:
         self._reference: Array | None = None
         self._standing_scans = 0
         self._odometry_standing: Pose = (0.0, 0.0, 0.0)
-        #: The wheels' increments of the last ``window_s`` (time_s, increment).
+        #: The wheels' increments of the last ``window_s`` (time_s, increment; creep only).
         self._odometry_recent: deque[tuple[float, Pose]] = deque(maxlen=32)
         #: (time_s, x_m, y_m, yaw_rad) of every scan; bounded (thinned past 50,000 scans,
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
@@ -211,17 +211,8 @@ class Mapper:
             # (summed: a slow creep adds up) to stay within the still limits.
             moved = compose(self._odometry_standing, odometry) if self.standing else odometry
             wheels_still = self._within(moved, self.still.still_m, self.still.still_deg)
-            recent = self._odometry_recent
-            recent.append((scan.time_s, odometry))
-            while recent and recent[0][0] <= scan.time_s - self.still.window_s:
-                recent.popleft()
-            window: Pose = (0.0, 0.0, 0.0)
-            for _, step in recent:
-                window = compose(window, step)
-            wheels_still = wheels_still and (
-                not self.still.creep
-                or self._within(window, self.still.still_m, self.still.still_deg)
-            )
+            if self.still.creep:  # the window is kept up every scan, so no short cut
+                wheels_still &= self._wheels_still_over_window(scan.time_s, odometry)
             self._odometry_standing = moved if wheels_still else (0.0, 0.0, 0.0)
         still = unchanged and wheels_still
         if self.still.creep and self.standing and not still and odometry is not None:
@@ -234,6 +225,18 @@ class Mapper:
         return self.add_points(
             pts, ranges, odometry, scan.time_s, insert=insert, still=still, heading=heading
         )
+
+    def _wheels_still_over_window(self, time_s: float, odometry: Pose) -> bool:
+        """Whether the wheels' motion over the last ``window_s``, this scan's ``odometry``
+        increment included, stays within the still limits (``StillSettings.creep``)."""
+        recent = self._odometry_recent
+        recent.append((time_s, odometry))
+        while recent and recent[0][0] <= time_s - self.still.window_s:
+            recent.popleft()
+        window: Pose = (0.0, 0.0, 0.0)
+        for _, step in recent:
+            window = compose(window, step)
+        return self._within(window, self.still.still_m, self.still.still_deg)
 
     @staticmethod
     def _within(motion: Pose, metres: float, degrees: float) -> bool:
