@@ -27,21 +27,27 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import foxglove
 import foxglove.messages
+import numpy as np
 from foxglove.channels import GridChannel
+from google.protobuf.message import DecodeError
 
 from services.fleet import NAME, session_config
 from services.foxglove_messages import occupancy_grid
 from services.mapping.mapper import Pose
-from services.mapping.merge import RobotMap, decode_grid, merge, place
+from services.mapping.merge import RobotMap, decode_grid, merge, on_walls, place, scan_endpoints
 from services.schemas import STATUS_SCHEMA
 
 log = logging.getLogger("robotd.base")
+#: The scans kept per robot for its heading (robots send one a second: 30 minutes, 5.5 kB
+#: each at most, 10 MB a robot). A robot's walls over its newest half hour give its heading.
+SCANS_KEPT = 1800
 
 
 @dataclass
@@ -84,6 +90,8 @@ class BaseStation:
         self._channels: dict[str, Any] = {}
         #: Each robot's newest map (foxglove.Grid bytes).
         self.maps: dict[str, bytes] = {}
+        #: Each robot's newest scans' beam ends (its frame), for its heading: bounded.
+        self.scans: dict[str, deque[Any]] = {}
         self.context = foxglove.Context()
         self.server = foxglove.start_server(
             name=f"robotd base {site}", host="127.0.0.1", port=port, context=self.context
@@ -144,6 +152,14 @@ class BaseStation:
             self.counts.bytes[robot] = self.counts.bytes.get(robot, 0) + len(payload)
             if topic == "map":  # the newest of each robot's maps, for the site map
                 self.maps[robot] = payload
+        if topic == "scan":
+            try:
+                ends = scan_endpoints(payload)
+            except (DecodeError, ValueError) as exc:
+                log.warning("base: undecodable scan robot=%s error=%s", robot, exc)
+                return
+            with self._lock:
+                self.scans.setdefault(robot, deque(maxlen=SCANS_KEPT)).append(ends)
 
     def _channel(self, topic: str, schema_name: str) -> Any:
         with self._lock:
@@ -209,11 +225,13 @@ class BaseStation:
         (:mod:`services.mapping.merge`); robots with no configured start are left out."""
         with self._lock:
             payloads = dict(self.maps)
+            scans = {r: list(s) for r, s in self.scans.items()}
         maps = {r: decode_grid(p) for r, p in payloads.items() if r in self.starts}
         if not maps:
             return None
         order = sorted(maps, key=lambda r: (len(r), r))  # r2 before r10
-        self.placements, self.match_scores = place(maps, self.starts, order)
+        walls = {r: on_walls(maps[r], np.concatenate(scans[r])) for r in maps if scans.get(r)}
+        self.placements, self.match_scores = place(maps, self.starts, order, walls)
         return merge(maps, self.placements, maps[order[0]].resolution)
 
     def publish_site_map(self) -> RobotMap | None:

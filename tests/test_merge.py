@@ -1,5 +1,5 @@
 """Registering one robot's map against the others' (services/mapping/merge.py), on maps
-built cell by cell, where the truth is known exactly."""
+built cell by cell and scans drawn on known walls, where the truth is known exactly."""
 
 from __future__ import annotations
 
@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from services.mapping import merge
-from services.mapping.merge import UNKNOWN, LikelihoodField, RobotMap, register
+from services.mapping.mapper import transformed
+from services.mapping.merge import (
+    UNKNOWN,
+    RobotMap,
+    place,
+    register,
+    scan_endpoints,
+    wall_direction,
+)
 
 RES = 0.04
 
@@ -48,8 +56,8 @@ def corridor_map(side: str) -> RobotMap:
     return RobotMap(cells, (0.0, 0.0, 0.0), RES)
 
 
-GUESSES = [(0.06, -0.05, 0.0), (-0.08, 0.04, 0.0), (0.1, 0.06, 0.005), (-0.1, -0.08, -0.005),
-           (0.15, 0.0, 0.0)]  # fmt: skip
+GUESSES = [(0.06, -0.05, 0.0), (-0.08, 0.04, 0.0), (0.1, 0.06, 0.0), (-0.1, -0.08, 0.0),
+           (0.15, 0.0, 0.0), (-0.3, 0.2, 0.0)]  # fmt: skip
 
 
 def _errors() -> list[float]:
@@ -60,43 +68,107 @@ def _errors() -> list[float]:
 def test_a_pillar_seen_from_its_two_sides_does_not_pull_the_maps_together(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """Each robot saw the pillars' other face, which lies in the other's unknown: matched,
-    the field pulls each face onto the other, 0.2 m apart. Only the cells that land where
-    the others' map knows something are matched: from 8-15 cm off, east is placed within
-    7 cm (0-6.4 cm, 3.4 cm on average); matching every cell, 13-18 cm off, all of it
-    toward the west."""
+    """Each robot saw the pillars' other face, which lies in the other's unknown. A wall on
+    unknown ground scores nothing, so the faces do not pull each other: from 8-36 cm off,
+    east is placed within 1 cm. Matched with a field 10 cm wide instead, the faces' ends
+    are blurred and it is placed centimetres off."""
     errors = _errors()
-    assert max(errors) < 0.07 and sum(errors) / len(errors) < 0.04, errors
-    monkeypatch.setattr(merge, "_known_at", lambda site, pts, pose: np.ones(len(pts), bool))
-    assert min(_errors()) > 0.12  # the test can tell
+    assert max(errors) < 0.01, errors
+    monkeypatch.setattr(merge, "WALL_SIGMA_M", 0.10)
+    assert max(_errors()) > 0.02  # the test can tell
 
 
-def test_a_site_field_is_free_beyond_its_walls_up_to_its_edge() -> None:
-    """The matching field is padded to whole coarse cells. The padding is free space: a
-    wall there (as a zero in the distance transform reads) made every cell near the grid's
-    edge fit, and inflated a match's score by the share of cells beyond the others' map."""
-    cells = np.full((45, 61), 0, dtype=np.uint8)  # neither a multiple of 4
+def test_the_wall_field_is_smooth_below_a_cell_and_nothing_off_the_map() -> None:
+    """The field is 1 on a wall cell's centre and falls as exp(-d^2/2 sigma^2) between
+    centres (bilinear), so a match can end between cells; beyond the map it is 0."""
+    cells = np.full((45, 61), 0, dtype=np.uint8)
     cells[20, 10:50] = 100
-    field = LikelihoodField.of(RobotMap(cells, (0.0, 0.0, 0.0), RES))
-    finest = field.pyramid[0]
-    assert finest.shape == (48, 64)
-    assert finest[20, 30] == pytest.approx(1.0)
-    assert float(finest[45:, :].max()) < 1e-3 and float(finest[:, 61:].max()) < 1e-3
+    field = merge.WallField.of(RobotMap(cells, (0.0, 0.0, 0.0), RES))
+    on_wall = np.array([[30.5 * RES, 20.5 * RES]])
+    shifts = np.array([[0.0, 0.0], [0.0, 0.01], [0.0, 0.02], [0.0, 0.04], [0.0, -3.0]])
+    values = field.sample(on_wall, shifts)[:, 0]
+    assert values[0] == pytest.approx(1.0)
+    assert values[0] > values[1] > values[2] > values[3] > 0.0
+    assert values[4] == 0.0
 
 
-def test_where_the_maps_say_nothing_the_configured_start_decides() -> None:
+def test_where_the_maps_say_nothing_along_a_corridor_the_match_says_so() -> None:
     """Two maps of a plain corridor say where the robot is across it, not along it. From a
-    guess 0.3 m along it (where a run-away chain of matches leaves a robot), the match
-    snaps across the corridor and stays decimetres off along it; with the configured start
-    it also comes back along it."""
+    guess 0.3 m along it, the match snaps across the corridor. Along it, it is drawn toward
+    more overlap of the two maps' walls (more walls on walls), to the search's edge: a
+    limit of scoring walls on walls (docs/fleet.md), which the hall's pillars overrule."""
     west, east = corridor_map("west"), corridor_map("east")
     for m in (west, east):  # no recess, no pillars: nothing fixes x
         m.cells[m.cells == 100] = 0
         m.cells[_c(0.4), :] = np.where(m.cells[_c(0.4) + 1, :] == 0, 100, UNKNOWN)
         m.cells[_c(4.4) - 1, :] = np.where(m.cells[_c(0.4) + 1, :] == 0, 100, UNKNOWN)
-    guess = (0.3, -0.05, 0.0)
-    alone, _ = register(east, west, guess)
-    started, score = register(east, west, guess, start=(0.0, 0.0, 0.0))
-    assert abs(alone[1]) < 0.01 and abs(started[1]) < 0.01  # across: the walls
-    assert abs(alone[0]) > 0.1, alone  # along: only the walls' ends, and not to the truth
-    assert abs(started[0]) < 0.05 and score > 0.9, (started, score)
+    found, score = register(east, west, (0.3, -0.05, 0.0))
+    assert abs(found[1]) < 0.01  # across: the walls
+    assert abs(found[0]) > 0.1 and abs(found[0] - 0.3) <= merge.SEARCH_M + 0.05, found
+    assert score >= merge.MIN_MATCH_SCORE
+
+
+def _room_scans(turn_deg: float, seed: int) -> np.ndarray:
+    """Scan endpoints on the walls of a 10 x 6 m room and a pillar, 1 cm of range noise,
+    seen from a frame turned ``turn_deg`` from the room's axes."""
+    rng = np.random.default_rng(seed)
+    sides = [((0, 0), (10, 0)), ((10, 0), (10, 6)), ((10, 6), (0, 6)), ((0, 6), (0, 0)),
+             ((4, 2), (4.6, 2)), ((4.6, 2), (4.6, 2.6))]  # fmt: skip
+    pts = []
+    for (x0, y0), (x1, y1) in sides:
+        t = rng.uniform(0, 1, 400)
+        p = np.c_[x0 + t * (x1 - x0), y0 + t * (y1 - y0)]
+        pts.append(p + rng.normal(0, 0.01, p.shape))
+    th = -math.radians(turn_deg)  # the room as the turned frame sees it
+    return transformed(np.concatenate(pts), (0.0, 0.0, th))
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 0.37, -0.68, 12.3, 44.0])
+def test_the_walls_direction_is_found_below_a_cell(turn_deg: float) -> None:
+    """Scan endpoints are not quantised: a frame turned 0.37° from the walls is measured
+    to 0.02° (a 4 cm map cell is 0.4° across 6 m), and a turn near 45° stays on its side."""
+    found = wall_direction(_room_scans(turn_deg, seed=1))
+    assert found is not None
+    want = math.remainder(math.radians(-turn_deg), math.pi / 2)
+    assert abs(math.degrees(math.remainder(found - want, math.pi / 2))) < 0.02, found
+    assert wall_direction(_room_scans(0.0, seed=2)[:100]) is None  # too few to say
+
+
+def test_the_scans_walls_correct_a_compass_half_a_degree_off() -> None:
+    """Two robots' maps of one corridor; the second's configured heading 0.6° off (a
+    compass's error). Its scans' walls give the heading back to within 0.05°, and its
+    placement with it; with no scans it keeps the compass's."""
+    west, east = corridor_map("west"), corridor_map("east")
+    walls = {"west": _room_scans(0.0, seed=3), "east": _room_scans(0.0, seed=4)}
+    configured = {"west": (0.0, 0.0, 0.0), "east": (0.05, -0.04, math.radians(0.6))}
+    placed, scores = place({"west": west, "east": east}, configured, ["west", "east"], walls)
+    assert abs(math.degrees(placed["east"][2])) < 0.05, placed
+    assert math.hypot(*placed["east"][:2]) < 0.02 and scores["east"] > 0.8, placed
+    kept, _ = place({"west": west, "east": east}, configured, ["west", "east"])
+    assert kept["east"][2] == configured["east"][2]
+
+
+def test_a_scan_decodes_to_its_beams_ends_and_garbage_is_refused() -> None:
+    """foxglove.LaserScan as robotd sends it (the URG's pose in the robot's map frame):
+    each return's end in that frame, beams without one left out. Random bytes (fixed seeds)
+    give a protobuf decode error or an array, never anything else."""
+    from foxglove.messages import LaserScan, Pose, Quaternion, Vector3
+    from google.protobuf.message import DecodeError
+
+    yaw = math.radians(90)
+    pose = Pose(position=Vector3(x=1.0, y=2.0, z=0.0),
+                orientation=Quaternion(x=0, y=0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))  # fmt: skip
+    scan = LaserScan(frame_id="world", pose=pose, start_angle=0.0, end_angle=math.pi / 2,
+                     ranges=[1.0, float("nan"), 2.0])  # fmt: skip
+    ends = scan_endpoints(scan.encode())
+    assert ends.shape == (2, 2)
+    assert ends[0] == pytest.approx([1.0, 3.0], abs=1e-6)  # 1 m ahead, the robot facing north
+    assert ends[1] == pytest.approx([-1.0, 2.0], abs=1e-6)  # 2 m to its left
+    rng = np.random.default_rng(0)
+    for n in range(200):
+        junk = rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8).tobytes()
+        try:
+            out = scan_endpoints(junk)
+        except DecodeError:
+            continue
+        assert out.ndim == 2 and out.shape[1] == 2, n

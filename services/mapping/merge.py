@@ -3,10 +3,12 @@
 Each robot sends its map as foxglove.Grid (uint8 occupancy percent, 255 unknown, row 0
 south, its origin pose in the robot's own frame). A robot's frame sits in the site frame at
 its start pose: configured, or from GPS and the compass, good to decimetres and degrees.
-:func:`register` refines it by matching the robot's occupied cells, as a scan, against the
-map the others make, with robotd's own matcher (coarse to fine, a heading search). The maps
-are then summed as log-odds on one site grid: evidence from two robots adds, where one saw
-a wall and the other free space the stronger wins, and unknown stays unknown.
+Its heading is measured from its scans (the base station keeps their endpoints): the
+direction of the walls they hit, below a cell (:func:`wall_direction`), against the first
+robot's. :func:`register` then searches its position: its walls on the other robots' walls
+and theirs on its own, each map on its own cell lattice. The maps are then summed as
+log-odds on one site grid: evidence from two robots adds, where one saw a wall and the
+other free space the stronger wins, and unknown stays unknown.
 """
 
 from __future__ import annotations
@@ -20,8 +22,7 @@ import cv2
 import numpy as np
 
 from services.mapping.files import OCCUPIED_THRESH
-from services.mapping.mapper import Pose, compose, transformed
-from services.mapping.matcher import MatchSettings, ScanMatcher
+from services.mapping.mapper import Pose, compose, relative, transformed
 
 Array = np.ndarray[Any, Any]
 UNKNOWN = 255
@@ -43,19 +44,9 @@ class RobotMap:
     resolution: float
 
 
-@cache
-def _grid_class() -> Any:
-    import foxglove.messages
-    from google.protobuf import descriptor_pb2, message_factory
-
-    schema = foxglove.messages.Grid.get_schema()
-    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
-    return message_factory.GetMessages(files)[schema.name]
-
-
 def decode_grid(payload: bytes) -> RobotMap:
     """A foxglove.Grid as robotd's stream sends it (one uint8 field per cell)."""
-    grid = _grid_class().FromString(payload)
+    grid = _message_class("Grid").FromString(payload)
     cols = grid.column_count
     if cols <= 0 or grid.cell_stride != 1 or len(grid.data) % cols:
         raise ValueError(f"not a one-byte-per-cell grid: {cols} columns, {len(grid.data)} bytes")
@@ -110,93 +101,159 @@ def merge(maps: dict[str, RobotMap], placements: dict[str, Pose], resolution: fl
     return RobotMap(percent, (float(lo[0]), float(lo[1]), 0.0), resolution)
 
 
-@dataclass
-class LikelihoodField:
-    """A matching field from occupied cells: exp(-d^2 / 2 sigma^2) of the distance d to the
-    nearest, max-pooled into coarser levels (:class:`~services.mapping.matcher.MatchField`).
-    Smoother than a map's own endpoint field, so a placement decimetres off still converges
-    (Thrun's likelihood field, as Karto's and Cartographer's coarse matching use)."""
+#: The walls' field width. Matched with a field 10 cm wide (robotd's URG match settings,
+#: Gauss-Newton from the configured start), no robot moved east-west from where it was
+#: configured: only the pillars' faces' ends say where a strip of the hall lies east-west,
+#: and a wide field blurs them away (docs/fleet.md). 2-3 cm is the maps' own scatter.
+WALL_SIGMA_M = 0.03
+#: How far from the configured start registration searches (each way, east and north): the
+#: configured starts are a tape's measurement, 10-20 cm off, and the site frame's own (the
+#: first robot's) is as far off again.
+SEARCH_M = 0.44
+#: The search's steps: (half-width, step) in metres, each about the best of the one before.
+#: The same placements at seeds 0-3 as 2 cm then 5 mm, in 1.7 s for five robots, not 5.9 s.
+STEPS = ((SEARCH_M, 0.04), (0.03, 0.01), (0.01, 0.005))
+#: A robot's map bends as it drives away from its start (its north end in the hall is 2-5 cm
+#: short after 14 m): a wall at distance d from the configured start weighs 1 / (1 + (d/L)^2).
+#: Over bench/fleet.py's seeds 0-3, the site map: L 3 or 5 m 89.9 %, 10 m 79.6 %, every wall
+#: alike 74.0 % (docs/fleet.md).
+BEND_M = 5.0
 
-    levels: int
-    pyramid: list[Array]
+
+@dataclass
+class WallField:
+    """How near each point of a map is to its walls: exp(-d^2 / 2 sigma^2) of the distance d
+    to the nearest cell at :data:`MATCHED_PERCENT` or more, 0 on free and unknown ground far
+    from them; sampled between cell centres bilinearly, so it is smooth below a cell."""
+
+    values: Array
+    origin: Pose
     resolution: float
-    origin: tuple[float, float]
 
     @classmethod
-    def of(cls, robot: RobotMap, sigma_m: float = 0.1, levels: int = 3) -> LikelihoodField:
-        occupied = (robot.cells >= MATCHED_PERCENT) & (robot.cells != UNKNOWN)
-        step = 1 << (levels - 1)
-        rows, cols = occupied.shape
-        # Padded to whole coarse cells with free space: a zero is a wall to the distance
-        # transform, and a padding of walls drew every cell near the edge onto it.
-        padded = np.ones((-(-rows // step) * step, -(-cols // step) * step), dtype=np.uint8)
-        padded[:rows, :cols] = ~occupied
-        distance = cv2.distanceTransform(padded, cv2.DIST_L2, 5) * robot.resolution
-        field = np.exp(-(distance**2) / (2 * sigma_m**2)).astype(np.float32)
-        pyramid = [field]
-        for _ in range(1, levels):
-            f = pyramid[-1]
-            pyramid.append(np.maximum(np.maximum(f[0::2, 0::2], f[0::2, 1::2]),
-                                      np.maximum(f[1::2, 0::2], f[1::2, 1::2])))  # fmt: skip
-        return cls(levels, pyramid, robot.resolution, (robot.origin[0], robot.origin[1]))
+    def of(cls, robot: RobotMap, sigma_m: float | None = None) -> WallField:
+        sigma_m = sigma_m or WALL_SIGMA_M
+        walls = (robot.cells >= MATCHED_PERCENT) & (robot.cells != UNKNOWN)
+        distance = cv2.distanceTransform((~walls).astype(np.uint8), cv2.DIST_L2, 5)
+        values = np.exp(-((distance * robot.resolution) ** 2) / (2 * sigma_m**2))
+        return cls(values.astype(np.float32), robot.origin, robot.resolution)
+
+    def sample(self, pts: Array, shifts: Array) -> Array:
+        """The field under ``pts`` (N, 2; the site frame) moved by each of ``shifts`` (K, 2):
+        (K, N), 0 outside the map."""
+        local = transformed(pts, relative(self.origin, (0.0, 0.0, 0.0)))
+        c, s = math.cos(self.origin[2]), math.sin(self.origin[2])
+        turned = shifts @ np.array([[c, -s], [s, c]])  # the shifts in the map's axes
+        at = (local[None, :, :] + turned[:, None, :]) / self.resolution - 0.5
+        corner = np.floor(at).astype(np.intp)
+        t = (at - corner).astype(np.float32)
+        rows, cols = self.values.shape
+        inside = ((corner[..., 0] >= 0) & (corner[..., 1] >= 0)
+                  & (corner[..., 0] < cols - 1) & (corner[..., 1] < rows - 1))  # fmt: skip
+        u = np.where(inside, corner[..., 0], 0)
+        v = np.where(inside, corner[..., 1], 0)
+        f, tx, ty = self.values, t[..., 0], t[..., 1]
+        out: Array = (f[v, u] * (1 - tx) * (1 - ty) + f[v, u + 1] * tx * (1 - ty)
+                      + f[v + 1, u] * (1 - tx) * ty + f[v + 1, u + 1] * tx * ty)  # fmt: skip
+        return np.where(inside, out, np.float32(0.0))
 
 
 def register(
     robot: RobotMap,
-    others: RobotMap,
+    others: RobotMap | list[RobotMap],
     guess: Pose,
     *,
-    search_deg: float = 0.0,
-    heading_sigma_deg: float = 0.5,
-    start: Pose | None = None,
+    heading: float | None = None,
 ) -> tuple[Pose, float]:
-    """``robot``'s placement in the site frame, refined from ``guess`` by matching its
-    occupied cells to the walls of ``others`` (the site map without it, unrotated); with the
-    match's score (the mean likelihood under the cells matched, 0-1; 0: too little to match).
+    """``robot``'s placement in the site frame, searched about ``guess`` by how well its walls
+    and the walls of ``others`` (the site map without it) lie on each other, with its
+    heading held at ``heading`` (from its scans' walls, :func:`wall_direction`; else the
+    guess's); with the match's score (the mean field under the walls matched, 0-1; 0: too
+    little to match).
 
-    Only the cells that land, at ``guess``, where the others' map knows something (free or
-    occupied) are matched: a wall the others never saw is no evidence of where the robot is.
-    Two robots see a pillar from its two sides, each face in the other's unknown, and the
-    field would pull each face onto the other (five robots: 15-20 cm off across the hall).
-    The robot's frame is the compass's: its heading is held to the guess's within about
-    ``heading_sigma_deg`` (a prior), where a chain of matches would let it wander. With
-    ``start`` (where the robot was configured to start, a user's measurement), the position
-    is pulled toward it by :data:`START_WEIGHT`: where the maps say little (east-west between
-    two strips of the hall), the measurement decides."""
-    pts = occupied_points(robot, MATCHED_PERCENT)
-    if len(pts) < 20 or not np.any(others.cells[others.cells != UNKNOWN] >= MATCHED_PERCENT):
+    Both ways round: the robot's walls on the others' field, and theirs on the robot's. A
+    wall that lands on unknown ground scores nothing either way, so a pillar's face the
+    others never saw does not pull (it would pull onto the face they saw, 0.6 m away). The
+    search is exhaustive on a 4 cm grid over +-:data:`SEARCH_M`, then 1 cm and 5 mm about
+    the best (:data:`STEPS`): where the maps say little (east-west between two strips), a
+    gradient from the guess does not move at all. Ties go to the offset nearest the guess (:data:`START_WEIGHT`)."""
+    theta = guess[2] if heading is None else heading
+    at = (guess[0], guess[1], theta)
+    me = _placed(robot, at)
+    mine = _thinned(occupied_points(me, MATCHED_PERCENT))  # in the site frame, at the guess
+    if len(mine) < 20:
         return guess, 0.0
-    pts = pts[:: max(1, len(pts) // 3000)]
-    pts = pts[_known_at(others, pts, guess)]
-    if len(pts) < MIN_MATCHED_CELLS:
+    # Each other map on its own lattice, not resampled onto the site's: nearest-cell
+    # resampling moves a wall by up to half a cell, and the chain of robots drifted by that
+    # (1.5 cm a robot, north-south). Both terms in the site frame: the robot's field moves
+    # with it, so its field under the others' walls moved by -shift is the robot moved by
+    # +shift.
+    theirs = [(WallField.of(k), k, pts, _bend_weights(pts, guess))
+              for k in ([others] if isinstance(others, RobotMap) else others)
+              if len(pts := _thinned(occupied_points(k, MATCHED_PERCENT))) >= 20]  # fmt: skip
+    mine_field, w_mine = WallField.of(me), _bend_weights(mine, guess)
+
+    def overlap(shift: Array) -> tuple[int, float]:
+        cells, weight = 0, 0.0
+        for _, k, pts, w in theirs:
+            a, b = _known_at(k, mine + shift), _known_at(me, pts - shift)
+            cells += int(a.sum() + b.sum())
+            weight += float(w_mine @ a + w @ b)
+        return cells, weight
+
+    if overlap(np.zeros(2))[0] < MIN_MATCHED_CELLS:
         return guess, 0.0
-    field = LikelihoodField.of(others)
-    # A heading off by sigma costs as much as a misfit of 0.1 under every cell.
-    theta_weight = 0.01 / math.radians(heading_sigma_deg) ** 2
-    matcher = ScanMatcher(MatchSettings(iterations=(10, 10, 20), search_deg=search_deg,
-                                        prior_weight_theta=theta_weight,
-                                        prior_weight_xy=0.0 if start is None else START_WEIGHT))  # fmt: skip
-    prior = guess if start is None else (start[0], start[1], guess[2])
-    found = matcher.match(field, pts, guess, prior=prior)
-    return found.pose, found.score
+    total = float(w_mine.sum()) * len(theirs) + sum(float(w.sum()) for *_, w in theirs)
+
+    def scores(shifts: Array) -> Array:
+        s: Array = np.zeros(len(shifts), dtype=np.float64)
+        for field, _, pts, w in theirs:
+            s += field.sample(mine, shifts) @ w_mine
+            s += mine_field.sample(pts, -shifts) @ w
+        pull: Array = START_WEIGHT * total * (shifts**2).sum(1)
+        return s - pull
+
+    best = np.zeros(2)
+    for half, step in STEPS:
+        n = round(half / step)
+        axis = np.arange(-n, n + 1) * step
+        grid = best + np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+        found = scores(grid)
+        best = grid[int(np.argmax(found))]
+    score = float(found.max()) / (overlap(best)[1] or 1.0)
+    return (at[0] + float(best[0]), at[1] + float(best[1]), theta), min(1.0, score)
 
 
-#: The pull toward the configured start (cost per m^2, per cell matched). Over eleven sets
-#: of five simulated robots' maps (bench/fleet.py's seeds 0-3 and seven captured before),
-#: the site map within 6 cm: none 71.6 %, 0.01 73.1 %, 0.03 73.9 % (7 sets better by up to
-#: 9 points, 4 worse by up to 1.6), 0.05 71.8 % (docs/fleet.md).
+def _thinned(pts: Array, most: int = 3000) -> Array:
+    return pts[:: max(1, -(-len(pts) // most))]
+
+
+def _placed(robot: RobotMap, at: Pose) -> RobotMap:
+    """``robot``'s map with its origin in the site frame, its frame at ``at``."""
+    return RobotMap(robot.cells, compose(at, robot.origin), robot.resolution)
+
+
+def _bend_weights(pts: Array, start: Pose) -> Array:
+    d2 = ((pts - np.asarray(start[:2])) ** 2).sum(axis=1)
+    weights: Array = (1.0 / (1.0 + d2 / BEND_M**2)).astype(np.float32)
+    return weights
+
+
+#: The pull toward the configured start (per m^2 of offset, per unit of wall weight): only a
+#: tie-break, 0.3 m costs 0.27 % of a perfect match. Two maps of a plain corridor say nothing
+#: along it, and the guess is kept there.
 START_WEIGHT = 0.03
 
 
-#: Fewer of a robot's cells than this where the others' map knows something: nothing to
-#: register it by.
+#: Fewer of the robots' walls than this where the other map knows something: nothing to
+#: register the robot by.
 MIN_MATCHED_CELLS = 50
 
 
-def _known_at(site: RobotMap, pts: Array, pose: Pose) -> Array:
-    """Which of ``pts`` (a robot's frame) land on a cell of ``site`` that is not unknown
-    when the robot's frame is at ``pose``."""
-    cells = np.floor((transformed(pts, pose) - site.origin[:2]) / site.resolution).astype(np.intp)
+def _known_at(site: RobotMap, pts: Array) -> Array:
+    """Which of ``pts`` (the site frame) land on a cell of ``site`` that is not unknown."""
+    local = transformed(pts, relative(site.origin, (0.0, 0.0, 0.0)))
+    cells = np.floor(local / site.resolution).astype(np.intp)
     rows, cols = site.cells.shape
     inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
     known = np.zeros(len(pts), dtype=bool)
@@ -204,35 +261,126 @@ def _known_at(site: RobotMap, pts: Array, pose: Pose) -> Array:
     return known
 
 
-#: A match scoring less than this (mean likelihood under the robot's walls matched) is not
-#: trusted: the robot keeps the placement it had. The simulated fleet's matches score
-#: 0.91-0.99 (before only the cells on the others' known ground were matched, every cell
-#: counted and r2 of three matched at 0.25, 37 cm off).
-MIN_MATCH_SCORE = 0.5
+#: A match scoring less than this (the mean wall field under the walls matched, their bend
+#: weights counted) is not trusted: the robot keeps its configured placement.
+MIN_MATCH_SCORE = 0.3
 
 
 def place(
-    maps: dict[str, RobotMap], configured: dict[str, Pose], order: list[str]
+    maps: dict[str, RobotMap],
+    configured: dict[str, Pose],
+    order: list[str],
+    walls_seen: dict[str, Array] | None = None,
 ) -> tuple[dict[str, Pose], dict[str, float]]:
     """Every robot's placement in the site frame (the first in ``order`` stays as
-    configured), and its last match's score. Each robot in turn is registered against those
-    placed before it (one not yet registered is still decimetres off and would pull the match
-    away), then twice against all the others."""
+    configured), and its match's score. Each robot in turn is registered against those
+    placed before it (one not yet registered is still decimetres off and would pull the
+    match away).
+
+    ``walls_seen``: each robot's scan endpoints on its own map's walls (its frame), from
+    which its heading relative to the first robot's is measured (:func:`wall_direction`);
+    a robot without them keeps its configured heading (the compass's, to about 0.5°, which
+    over a 17 m strip is 15 cm)."""
     placed = dict(configured)
     scores: dict[str, float] = {}
-
-    def registered(robot: str, among: list[str], guess: Pose) -> None:
-        rest = merge({r: maps[r] for r in among}, placed, maps[robot].resolution)
-        pose, scores[robot] = register(maps[robot], rest, guess, start=configured[robot])
-        if scores[robot] >= MIN_MATCH_SCORE:
-            placed[robot] = pose
-
+    directions = {r: wall_direction(p) for r, p in (walls_seen or {}).items()}
     done = [r for r in order[:1] if r in maps]
     for robot in order[1:]:
-        if robot in maps and robot in configured and done:
-            registered(robot, done, configured[robot])
-            done.append(robot)
-    for _ in range(2):
-        for robot in done[1:]:
-            registered(robot, [r for r in done if r != robot], placed[robot])
+        if robot not in maps or robot not in configured or not done:
+            continue
+        guess, first = configured[robot], done[0]
+        heading = None
+        mine, theirs = directions.get(robot), directions.get(first)
+        if mine is not None and theirs is not None:
+            # Walls at direction a in the site frame appear at a - heading in the robot's;
+            # the compass says which quarter turn.
+            seen = configured[first][2] + theirs - mine
+            heading = seen + round((guess[2] - seen) / (math.pi / 2)) * (math.pi / 2)
+        rest = [_placed(maps[r], placed[r]) for r in done]
+        pose, scores[robot] = register(maps[robot], rest, guess, heading=heading)
+        if scores[robot] >= MIN_MATCH_SCORE:
+            placed[robot] = pose
+        done.append(robot)
     return placed, scores
+
+
+@cache
+def _message_class(kind: str) -> Any:
+    """The protobuf class of ``foxglove.<kind>``, from the schema foxglove-sdk ships."""
+    import foxglove.messages
+    from google.protobuf import descriptor_pb2, message_factory
+
+    schema = getattr(foxglove.messages, kind).get_schema()
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+    return message_factory.GetMessages(files)[schema.name]
+
+
+def scan_endpoints(payload: bytes) -> Array:
+    """Where a foxglove.LaserScan's beams ended (N, 2; float32, its frame: the robot's map
+    frame, where robotd sends its URG's scans from), beams without a return left out."""
+    scan = _message_class("LaserScan").FromString(payload)
+    ranges = np.asarray(scan.ranges, dtype=np.float64)
+    if len(ranges) < 2:
+        return np.zeros((0, 2), dtype=np.float32)
+    angles = scan.start_angle + np.arange(len(ranges)) * (
+        (scan.end_angle - scan.start_angle) / (len(ranges) - 1)
+    )
+    ok = np.isfinite(ranges) & (ranges > 0.0)
+    q = scan.pose.orientation
+    yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+    beams = np.stack((ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])), -1)
+    ends = transformed(beams, (scan.pose.position.x, scan.pose.position.y, yaw))
+    return ends.astype(np.float32)
+
+
+def on_walls(robot: RobotMap, pts: Array) -> Array:
+    """Those of ``pts`` (the robot's frame) that land on its own map's walls (cells at
+    :data:`MATCHED_PERCENT` or more): a scan's returns from people and clutter left out."""
+    local = transformed(pts.astype(np.float64), relative(robot.origin, (0.0, 0.0, 0.0)))
+    cells = np.floor(local / robot.resolution).astype(np.intp)
+    rows, cols = robot.cells.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
+    value = np.full(len(pts), UNKNOWN, dtype=np.uint8)
+    value[inside] = robot.cells[cells[inside, 1], cells[inside, 0]]
+    kept: Array = pts[(value >= MATCHED_PERCENT) & (value != UNKNOWN)]
+    return kept
+
+
+def _sharpness(pts: Array, theta: float, bin_m: float) -> float:
+    c, s = math.cos(theta), math.sin(theta)
+    total = 0.0
+    for along in (pts[:, 0] * c + pts[:, 1] * s, pts[:, 1] * c - pts[:, 0] * s):
+        counts = np.bincount(np.floor((along - along.min()) / bin_m).astype(np.intp))
+        total += float((counts.astype(np.float64) ** 2).sum())
+    return total
+
+
+def wall_direction(pts: Array) -> float | None:
+    """The direction of the walls under ``pts`` (scan endpoints on walls, one robot's
+    frame), rad in [-pi/4, pi/4): where the points' projections along it and across it
+    are sharpest (the sum of squared counts, 1 cm bins, 0.01° steps, the peak interpolated).
+    None with fewer than :data:`MIN_WALL_POINTS`.
+
+    Below a cell: a map's 4 cm cells put a wall 0.4° off their rows into the rows, and its
+    own direction is the lattice's. Scan endpoints are not quantised, and a turn of them by
+    0.37° is found to 0.001°. Two robots in one building see walls of the same directions;
+    the difference of theirs is their relative heading, modulo a quarter turn."""
+    if len(pts) < MIN_WALL_POINTS:
+        return None
+    # Thinned evenly: half an hour of scans is a million points, and 20,000 say the same.
+    pts = pts[:: max(1, -(-len(pts) // MOST_WALL_POINTS))].astype(np.float64)
+    coarse = np.radians(np.arange(-45.0, 45.0, 0.25))
+    best = float(coarse[int(np.argmax([_sharpness(pts, t, 0.04) for t in coarse]))])
+    fine = best + np.radians(np.arange(-0.5, 0.50001, 0.01))
+    sharp = np.array([_sharpness(pts, t, 0.01) for t in fine])
+    k = int(np.argmax(sharp))
+    shift = 0.0
+    if 0 < k < len(sharp) - 1:
+        a, b, c = sharp[k - 1], sharp[k], sharp[k + 1]
+        shift = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c else 0.0
+    return math.remainder(float(fine[k]) + shift * math.radians(0.01), math.pi / 2)
+
+
+#: Fewer scan endpoints on walls than this: no heading from them; more than the most are
+#: thinned to it.
+MIN_WALL_POINTS, MOST_WALL_POINTS = 500, 20_000
