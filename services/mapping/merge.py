@@ -250,14 +250,20 @@ START_WEIGHT = 0.03
 MIN_MATCHED_CELLS = 50
 
 
+def _cell_values(robot: RobotMap, pts: Array) -> Array:
+    """The cells of ``robot``'s map under ``pts`` (its origin's frame); unknown off the map."""
+    local = transformed(pts.astype(np.float64), relative(robot.origin, (0.0, 0.0, 0.0)))
+    cells = np.floor(local / robot.resolution).astype(np.intp)
+    rows, cols = robot.cells.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
+    values = np.full(len(pts), UNKNOWN, dtype=np.uint8)
+    values[inside] = robot.cells[cells[inside, 1], cells[inside, 0]]
+    return values
+
+
 def _known_at(site: RobotMap, pts: Array) -> Array:
     """Which of ``pts`` (the site frame) land on a cell of ``site`` that is not unknown."""
-    local = transformed(pts, relative(site.origin, (0.0, 0.0, 0.0)))
-    cells = np.floor(local / site.resolution).astype(np.intp)
-    rows, cols = site.cells.shape
-    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
-    known = np.zeros(len(pts), dtype=bool)
-    known[inside] = site.cells[cells[inside, 1], cells[inside, 0]] != UNKNOWN
+    known: Array = _cell_values(site, pts) != UNKNOWN
     return known
 
 
@@ -336,12 +342,7 @@ def scan_endpoints(payload: bytes) -> Array:
 def on_walls(robot: RobotMap, pts: Array) -> Array:
     """Those of ``pts`` (the robot's frame) that land on its own map's walls (cells at
     :data:`MATCHED_PERCENT` or more): a scan's returns from people and clutter left out."""
-    local = transformed(pts.astype(np.float64), relative(robot.origin, (0.0, 0.0, 0.0)))
-    cells = np.floor(local / robot.resolution).astype(np.intp)
-    rows, cols = robot.cells.shape
-    inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)
-    value = np.full(len(pts), UNKNOWN, dtype=np.uint8)
-    value[inside] = robot.cells[cells[inside, 1], cells[inside, 0]]
+    value = _cell_values(robot, pts)
     kept: Array = pts[(value >= MATCHED_PERCENT) & (value != UNKNOWN)]
     return kept
 
