@@ -146,6 +146,10 @@ def test_the_scans_walls_correct_a_compass_half_a_degree_off() -> None:
     assert math.hypot(*placed["east"][:2]) < 0.02 and scores["east"] > 0.8, placed
     kept, _ = place({"west": west, "east": east}, configured, ["west", "east"])
     assert kept["east"][2] == configured["east"][2]
+    # Walls turned 20° from the first robot's are other walls, not a compass 20° off.
+    walls["east"] = _room_scans(20.0, seed=4)
+    turned, _ = place({"west": west, "east": east}, configured, ["west", "east"], walls)
+    assert turned["east"][2] == configured["east"][2]
 
 
 def test_a_scan_decodes_to_its_beams_ends_and_garbage_is_refused() -> None:

@@ -285,7 +285,8 @@ def place(
 
     ``walls_seen``: each robot's scan endpoints on its own map's walls (its frame), from
     which its heading relative to the first robot's is measured (:func:`wall_direction`);
-    a robot without them keeps its configured heading (the compass's, to about 0.5°, which
+    a robot without them, or whose walls say a heading :data:`HEADING_TRUST_DEG` or more
+    from the compass's, keeps its configured heading (the compass's, to about 0.5°, which
     over a 17 m strip is 15 cm)."""
     placed = dict(configured)
     scores: dict[str, float] = {}
@@ -301,13 +302,21 @@ def place(
             # Walls at direction a in the site frame appear at a - heading in the robot's;
             # the compass says which quarter turn.
             seen = configured[first][2] + theirs - mine
-            heading = seen + round((guess[2] - seen) / (math.pi / 2)) * (math.pi / 2)
+            seen += round((guess[2] - seen) / (math.pi / 2)) * (math.pi / 2)
+            if abs(math.remainder(seen - guess[2], math.tau)) <= math.radians(HEADING_TRUST_DEG):
+                heading = seen
         rest = [_placed(maps[r], placed[r]) for r in done]
         pose, scores[robot] = register(maps[robot], rest, guess, heading=heading)
         if scores[robot] >= MIN_MATCH_SCORE:
             placed[robot] = pose
         done.append(robot)
     return placed, scores
+
+
+#: A heading from the scans' walls this far or farther from the compass's is not taken: the
+#: two robots' walls are not the same walls (a building whose wings meet at an angle), and
+#: a compass is good to a degree or two.
+HEADING_TRUST_DEG = 3.0
 
 
 @cache
