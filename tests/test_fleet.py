@@ -274,3 +274,33 @@ def test_a_bad_start_pose_for_the_base_station_is_one_line_and_exit_2(
     assert exit_.value.code == 2
     err = capsys.readouterr().err
     assert "argument --start" in err and bad in err, err
+
+
+def test_the_base_station_keeps_each_robots_newest_scans_for_its_heading(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Scans (foxglove.LaserScan) are kept as their beams' ends, at most ``SCANS_KEPT`` a
+    robot, the newest; one that does not decode is logged and skipped."""
+    from foxglove.messages import LaserScan
+
+    import robot.base
+
+    monkeypatch.setattr(robot.base, "SCANS_KEPT", 3)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    base = BaseStation("test", listen=(endpoint,), port=0)
+    link = FleetLink(FleetSettings(site="test", robot="r4", connect=(endpoint,)))
+    try:
+        assert wait_for(lambda: len(list(link.session.info.routers_zid())) == 1)
+        # A robot sends a scan a second (THROTTLE_S): these are 2 s apart.
+        link.offer("/robotd/scan", "foxglove.LaserScan", b"\xff\xff\xff", 1)
+        for k in range(5):
+            scan = LaserScan(frame_id="world", start_angle=0.0, end_angle=1.0,
+                             ranges=[1.0 + k, float("nan"), 2.0])  # fmt: skip
+            link.offer("/robotd/scan", "foxglove.LaserScan", scan.encode(), (k + 1) * 2_000_000_000)
+        assert wait_for(lambda: base.counts.robots.get("r4", 0) == 6), base.counts
+    finally:
+        link.close()
+        base.close()
+    kept = list(base.scans["r4"])
+    assert len(kept) == 3 and all(ends.shape == (2, 2) for ends in kept)
+    assert [float(ends[0, 0]) for ends in kept] == pytest.approx([3.0, 4.0, 5.0])
