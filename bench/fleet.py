@@ -82,7 +82,7 @@ def one(args: argparse.Namespace, seed: int) -> dict[str, Any]:
           f"{site.get('occupied_cells', 0)} occupied cells, "
           f"{100 * site.get('within_6_cm_of_a_wall', 0):.1f} % within 6 cm of a true wall "
           f"({100 * site.get('at_true_starts_within_6_cm', 0):.1f} % with the maps at their "
-          "true starts)")  # fmt: skip
+          f"true starts); registered and merged in {s.get('site_merge_s', 0):.2f} s")  # fmt: skip
     own = s.get("robot_maps_within_6_cm", {})
     print("each robot's own map within 6 cm: "
           + ", ".join(f"{r} {100 * v:.1f} %" for r, v in own.items()))  # fmt: skip

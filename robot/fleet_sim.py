@@ -98,8 +98,11 @@ def run_fleet(
         codes = [p.wait(timeout=1800) for p in processes]
         time.sleep(1.0)  # the last messages in flight
         wall_s = time.monotonic() - started
+        merging = time.perf_counter()
         site = station.publish_site_map()  # into the site recording too
+        merge_s = time.perf_counter() - merging
         summary = _summarise(station, site, robots, truth, configured, seed, codes, wall_s, out)
+        summary["site_merge_s"] = round(merge_s, 2)  # registering and merging, the last time
     finally:
         for p in processes:
             if p.poll() is None:
