@@ -201,7 +201,11 @@ def register(
             weight += float(w_mine @ a + w @ b)
         return cells, weight
 
-    if overlap(np.zeros(2))[0] < MIN_MATCHED_CELLS:
+    # Counted on every wall cell, not the thinned ones (a strip's map has 9,000).
+    every = occupied_points(me, MATCHED_PERCENT)
+    shared = sum(int(_known_at(k, every).sum() + _known_at(me, occupied_points(k, MATCHED_PERCENT)).sum())
+                 for _, k, _, _ in theirs)  # fmt: skip
+    if shared < MIN_MATCHED_CELLS:
         return guess, 0.0
     total = float(w_mine.sum()) * len(theirs) + sum(float(w.sum()) for *_, w in theirs)
 
