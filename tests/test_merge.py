@@ -160,8 +160,8 @@ def test_a_scan_decodes_to_its_beams_ends_and_garbage_is_refused() -> None:
     from google.protobuf.message import DecodeError
 
     yaw = math.radians(90)
-    pose = Pose(position=Vector3(x=1.0, y=2.0, z=0.0),
-                orientation=Quaternion(x=0, y=0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))  # fmt: skip
+    facing = Quaternion(x=0, y=0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+    pose = Pose(position=Vector3(x=1.0, y=2.0, z=0.0), orientation=facing)
     scan = LaserScan(frame_id="world", pose=pose, start_angle=0.0, end_angle=math.pi / 2,
                      ranges=[1.0, float("nan"), 2.0])  # fmt: skip
     ends = scan_endpoints(scan.encode())

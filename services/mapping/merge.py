@@ -176,7 +176,8 @@ def register(
     others never saw does not pull (it would pull onto the face they saw, 0.6 m away). The
     search is exhaustive on a 4 cm grid over +-:data:`SEARCH_M`, then 1 cm and 5 mm about
     the best (:data:`STEPS`): where the maps say little (east-west between two strips), a
-    gradient from the guess does not move at all. Ties go to the offset nearest the guess (:data:`START_WEIGHT`)."""
+    gradient from the guess does not move at all. Ties go to the offset nearest the guess
+    (:data:`START_WEIGHT`)."""
     theta = guess[2] if heading is None else heading
     at = (guess[0], guess[1], theta)
     me = _placed(robot, at)
@@ -203,8 +204,11 @@ def register(
 
     # Counted on every wall cell, not the thinned ones (a strip's map has 9,000).
     every = occupied_points(me, MATCHED_PERCENT)
-    shared = sum(int(_known_at(k, every).sum() + _known_at(me, occupied_points(k, MATCHED_PERCENT)).sum())
-                 for _, k, _, _ in theirs)  # fmt: skip
+    shared = sum(
+        int(_known_at(k, every).sum())
+        + int(_known_at(me, occupied_points(k, MATCHED_PERCENT)).sum())
+        for _, k, _, _ in theirs
+    )
     if shared < MIN_MATCHED_CELLS:
         return guess, 0.0
     total = float(w_mine.sum()) * len(theirs) + sum(float(w.sum()) for *_, w in theirs)
