@@ -41,7 +41,8 @@ from google.protobuf.message import DecodeError
 from services.fleet import NAME, session_config
 from services.foxglove_messages import occupancy_grid
 from services.mapping.mapper import Pose
-from services.mapping.merge import RobotMap, decode_grid, merge, on_walls, place, scan_endpoints
+from services.mapping.merge import RobotMap, decode_grid, merge, on_walls, place
+from services.mapping.scan_walls import scan_endpoints
 from services.schemas import STATUS_SCHEMA
 
 log = logging.getLogger("robotd.base")

@@ -4,6 +4,8 @@ the same bytes, the fleet link): timestamps, planar poses, packed point clouds."
 from __future__ import annotations
 
 import math
+from functools import cache
+from typing import Any
 
 import numpy as np
 from foxglove.messages import (
@@ -88,3 +90,15 @@ def occupancy_grid(
         ],
         data=data.tobytes(),
     )
+
+
+@cache
+def message_class(kind: str) -> Any:
+    """The protobuf class of ``foxglove.<kind>`` (e.g. ``"Grid"``), from the schema that
+    foxglove-sdk ships: for decoding what robotd itself encoded."""
+    import foxglove.messages
+    from google.protobuf import descriptor_pb2, message_factory
+
+    schema = getattr(foxglove.messages, kind).get_schema()
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+    return message_factory.GetMessages(files)[schema.name]

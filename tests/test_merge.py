@@ -10,14 +10,8 @@ import pytest
 
 from services.mapping import merge
 from services.mapping.mapper import transformed
-from services.mapping.merge import (
-    UNKNOWN,
-    RobotMap,
-    place,
-    register,
-    scan_endpoints,
-    wall_direction,
-)
+from services.mapping.merge import UNKNOWN, RobotMap, place, register
+from services.mapping.scan_walls import scan_endpoints, wall_direction
 
 RES = 0.04
 

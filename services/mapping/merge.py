@@ -4,25 +4,26 @@ Each robot sends its map as foxglove.Grid (uint8 occupancy percent, 255 unknown,
 south, its origin pose in the robot's own frame). A robot's frame sits in the site frame at
 its start pose: configured, or from GPS and the compass, good to decimetres and degrees.
 Its heading is measured from its scans (the base station keeps their endpoints): the
-direction of the walls they hit, below a cell (:func:`wall_direction`), against the first
-robot's. :func:`register` then searches its position: its walls on the other robots' walls
-and theirs on its own, each map on its own cell lattice. The maps are then summed as
-log-odds on one site grid: evidence from two robots adds, where one saw a wall and the
-other free space the stronger wins, and unknown stays unknown.
+direction of the walls they hit, below a cell (:mod:`services.mapping.scan_walls`),
+against the first robot's. :func:`register` then searches its position: its walls on the
+other robots' walls and theirs on its own, each map on its own cell lattice. The maps are
+then summed as log-odds on one site grid: evidence from two robots adds, where one saw a
+wall and the other free space the stronger wins, and unknown stays unknown.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cache
 from typing import Any
 
 import cv2
 import numpy as np
 
+from services.foxglove_messages import message_class
 from services.mapping.files import OCCUPIED_THRESH
 from services.mapping.mapper import Pose, compose, relative, transformed
+from services.mapping.scan_walls import wall_direction
 
 Array = np.ndarray[Any, Any]
 UNKNOWN = 255
@@ -46,7 +47,7 @@ class RobotMap:
 
 def decode_grid(payload: bytes) -> RobotMap:
     """A foxglove.Grid as robotd's stream sends it (one uint8 field per cell)."""
-    grid = _message_class("Grid").FromString(payload)
+    grid = message_class("Grid").FromString(payload)
     cols = grid.column_count
     if cols <= 0 or grid.cell_stride != 1 or len(grid.data) % cols:
         raise ValueError(f"not a one-byte-per-cell grid: {cols} columns, {len(grid.data)} bytes")
@@ -110,6 +111,8 @@ WALL_SIGMA_M = 0.03
 #: configured starts are a tape's measurement, 10-20 cm off, and the site frame's own (the
 #: first robot's) is as far off again.
 SEARCH_M = 0.44
+#: How far the second pass (each robot against all the others) searches about its placement.
+REFINE_M = 0.12
 #: The search's steps: (half-width, step) in metres, each about the best of the one before.
 #: The same placements at seeds 0-3 as 2 cm then 5 mm, in 1.7 s for five robots, not 5.9 s.
 STEPS = ((SEARCH_M, 0.04), (0.03, 0.01), (0.01, 0.005))
@@ -164,6 +167,7 @@ def register(
     guess: Pose,
     *,
     heading: float | None = None,
+    search_m: float = SEARCH_M,
 ) -> tuple[Pose, float]:
     """``robot``'s placement in the site frame, searched about ``guess`` by how well its walls
     and the walls of ``others`` (the site map without it) lie on each other, with its
@@ -174,7 +178,7 @@ def register(
     Both ways round: the robot's walls on the others' field, and theirs on the robot's. A
     wall that lands on unknown ground scores nothing either way, so a pillar's face the
     others never saw does not pull (it would pull onto the face they saw, 0.6 m away). The
-    search is exhaustive on a 4 cm grid over +-:data:`SEARCH_M`, then 1 cm and 5 mm about
+    search is exhaustive on a 4 cm grid over +-``search_m``, then 1 cm and 5 mm about
     the best (:data:`STEPS`): where the maps say little (east-west between two strips), a
     gradient from the guess does not move at all. Ties go to the offset nearest the guess
     (:data:`START_WEIGHT`)."""
@@ -222,7 +226,7 @@ def register(
         return s - pull
 
     best = np.zeros(2)
-    for half, step in STEPS:
+    for half, step in ((search_m, STEPS[0][1]), *STEPS[1:]):
         n = round(half / step)
         axis = np.arange(-n, n + 1) * step
         grid = best + np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
@@ -289,7 +293,7 @@ def place(
     """Every robot's placement in the site frame (the first in ``order`` stays as
     configured), and its match's score. Each robot in turn is registered against those
     placed before it (one not yet registered is still decimetres off and would pull the
-    match away).
+    match away), then once against all the others, within :data:`REFINE_M`.
 
     ``walls_seen``: each robot's scan endpoints on its own map's walls (its frame), from
     which its heading relative to the first robot's is measured (:func:`wall_direction`);
@@ -318,6 +322,16 @@ def place(
         if scores[robot] >= MIN_MATCH_SCORE:
             placed[robot] = pose
         done.append(robot)
+    # Then each against all the others, near where it was placed: a robot placed against
+    # its western neighbours alone is now held by its eastern ones too.
+    for robot in done[1:]:
+        if scores.get(robot, 0.0) < MIN_MATCH_SCORE:
+            continue
+        rest = [_placed(maps[r], placed[r]) for r in done if r != robot]
+        pose, score = register(maps[robot], rest, placed[robot], heading=placed[robot][2],
+                               search_m=REFINE_M)  # fmt: skip
+        if score >= MIN_MATCH_SCORE:
+            placed[robot], scores[robot] = pose, score
     return placed, scores
 
 
@@ -327,78 +341,9 @@ def place(
 HEADING_TRUST_DEG = 3.0
 
 
-@cache
-def _message_class(kind: str) -> Any:
-    """The protobuf class of ``foxglove.<kind>``, from the schema foxglove-sdk ships."""
-    import foxglove.messages
-    from google.protobuf import descriptor_pb2, message_factory
-
-    schema = getattr(foxglove.messages, kind).get_schema()
-    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
-    return message_factory.GetMessages(files)[schema.name]
-
-
-def scan_endpoints(payload: bytes) -> Array:
-    """Where a foxglove.LaserScan's beams ended (N, 2; float32, its frame: the robot's map
-    frame, where robotd sends its URG's scans from), beams without a return left out."""
-    scan = _message_class("LaserScan").FromString(payload)
-    ranges = np.asarray(scan.ranges, dtype=np.float64)
-    if len(ranges) < 2:
-        return np.zeros((0, 2), dtype=np.float32)
-    angles = scan.start_angle + np.arange(len(ranges)) * (
-        (scan.end_angle - scan.start_angle) / (len(ranges) - 1)
-    )
-    ok = np.isfinite(ranges) & (ranges > 0.0)
-    q = scan.pose.orientation
-    yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
-    beams = np.stack((ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])), -1)
-    ends = transformed(beams, (scan.pose.position.x, scan.pose.position.y, yaw))
-    return ends.astype(np.float32)
-
-
 def on_walls(robot: RobotMap, pts: Array) -> Array:
     """Those of ``pts`` (the robot's frame) that land on its own map's walls (cells at
     :data:`MATCHED_PERCENT` or more): a scan's returns from people and clutter left out."""
     value = _cell_values(robot, pts)
     kept: Array = pts[(value >= MATCHED_PERCENT) & (value != UNKNOWN)]
     return kept
-
-
-def _sharpness(pts: Array, theta: float, bin_m: float) -> float:
-    c, s = math.cos(theta), math.sin(theta)
-    total = 0.0
-    for along in (pts[:, 0] * c + pts[:, 1] * s, pts[:, 1] * c - pts[:, 0] * s):
-        counts = np.bincount(np.floor((along - along.min()) / bin_m).astype(np.intp))
-        total += float((counts.astype(np.float64) ** 2).sum())
-    return total
-
-
-def wall_direction(pts: Array) -> float | None:
-    """The direction of the walls under ``pts`` (scan endpoints on walls, one robot's
-    frame), rad in [-pi/4, pi/4): where the points' projections along it and across it
-    are sharpest (the sum of squared counts, 1 cm bins, 0.01° steps, the peak interpolated).
-    None with fewer than :data:`MIN_WALL_POINTS`.
-
-    Below a cell: a map's 4 cm cells put a wall 0.4° off their rows into the rows, and its
-    own direction is the lattice's. Scan endpoints are not quantised, and a turn of them by
-    0.37° is found to 0.001°. Two robots in one building see walls of the same directions;
-    the difference of theirs is their relative heading, modulo a quarter turn."""
-    if len(pts) < MIN_WALL_POINTS:
-        return None
-    # Thinned evenly: half an hour of scans is a million points, and 20,000 say the same.
-    pts = pts[:: max(1, -(-len(pts) // MOST_WALL_POINTS))].astype(np.float64)
-    coarse = np.radians(np.arange(-45.0, 45.0, 0.25))
-    best = float(coarse[int(np.argmax([_sharpness(pts, t, 0.04) for t in coarse]))])
-    fine = best + np.radians(np.arange(-0.5, 0.50001, 0.01))
-    sharp = np.array([_sharpness(pts, t, 0.01) for t in fine])
-    k = int(np.argmax(sharp))
-    shift = 0.0
-    if 0 < k < len(sharp) - 1:
-        a, b, c = sharp[k - 1], sharp[k], sharp[k + 1]
-        shift = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c else 0.0
-    return math.remainder(float(fine[k]) + shift * math.radians(0.01), math.pi / 2)
-
-
-#: Fewer scan endpoints on walls than this: no heading from them; more than the most are
-#: thinned to it.
-MIN_WALL_POINTS, MOST_WALL_POINTS = 500, 20_000
