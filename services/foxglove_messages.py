@@ -33,6 +33,12 @@ def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
 
 
+def quaternion_yaw(q: Any) -> float:
+    """The yaw (radians about z) of a quaternion with fields x, y, z, w: the inverse of
+    :func:`yaw_quaternion` for a rotation about z."""
+    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+
+
 def planar_pose(x_m: float, y_m: float, yaw_rad: float) -> Pose:
     """A foxglove Pose on the floor: (x, y) metres, turned ``yaw_rad`` about z."""
     return Pose(position=Vector3(x=x_m, y=y_m, z=0.0), orientation=yaw_rotation(yaw_rad))

@@ -20,9 +20,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.foxglove_messages import message_class
+from services.foxglove_messages import message_class, quaternion_yaw
+from services.mapping.corrections import inverse
 from services.mapping.files import OCCUPIED_THRESH
-from services.mapping.mapper import Pose, compose, relative, transformed
+from services.mapping.mapper import Pose, compose, transformed
 from services.mapping.scan_walls import wall_direction
 
 Array = np.ndarray[Any, Any]
@@ -52,8 +53,7 @@ def decode_grid(payload: bytes) -> RobotMap:
     if cols <= 0 or grid.cell_stride != 1 or len(grid.data) % cols:
         raise ValueError(f"not a one-byte-per-cell grid: {cols} columns, {len(grid.data)} bytes")
     cells = np.frombuffer(grid.data, dtype=np.uint8).reshape(-1, cols)
-    q = grid.pose.orientation
-    yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+    yaw = quaternion_yaw(grid.pose.orientation)
     return RobotMap(cells, (grid.pose.position.x, grid.pose.position.y, yaw), grid.cell_size.x)
 
 
@@ -144,7 +144,7 @@ class WallField:
     def sample(self, pts: Array, shifts: Array) -> Array:
         """The field under ``pts`` (N, 2; the site frame) moved by each of ``shifts`` (K, 2):
         (K, N), 0 outside the map."""
-        local = transformed(pts, relative(self.origin, (0.0, 0.0, 0.0)))
+        local = transformed(pts, inverse(self.origin))
         c, s = math.cos(self.origin[2]), math.sin(self.origin[2])
         turned = shifts @ np.array([[c, -s], [s, c]])  # the shifts in the map's axes
         at = (local[None, :, :] + turned[:, None, :]) / self.resolution - 0.5
@@ -193,26 +193,21 @@ def register(
     # (1.5 cm a robot, north-south). Both terms in the site frame: the robot's field moves
     # with it, so its field under the others' walls moved by -shift is the robot moved by
     # +shift.
+    walls_of = [(k, occupied_points(k, MATCHED_PERCENT))
+                for k in ([others] if isinstance(others, RobotMap) else others)]  # fmt: skip
     theirs = [(WallField.of(k), k, pts, _bend_weights(pts, guess))
-              for k in ([others] if isinstance(others, RobotMap) else others)
-              if len(pts := _thinned(occupied_points(k, MATCHED_PERCENT))) >= 20]  # fmt: skip
+              for k, every in walls_of if len(pts := _thinned(every)) >= 20]  # fmt: skip
     mine_field, w_mine = WallField.of(me), _bend_weights(mine, guess)
 
-    def overlap(shift: Array) -> tuple[int, float]:
-        cells, weight = 0, 0.0
-        for _, k, pts, w in theirs:
-            a, b = _known_at(k, mine + shift), _known_at(me, pts - shift)
-            cells += int(a.sum() + b.sum())
-            weight += float(w_mine @ a + w @ b)
-        return cells, weight
+    def overlap(shift: Array) -> float:
+        """The weight of the walls, both ways, on the other map's known ground."""
+        return sum(float(w_mine @ _known_at(k, mine + shift) + w @ _known_at(me, pts - shift))
+                   for _, k, pts, w in theirs)  # fmt: skip
 
     # Counted on every wall cell, not the thinned ones (a strip's map has 9,000).
-    every = occupied_points(me, MATCHED_PERCENT)
-    shared = sum(
-        int(_known_at(k, every).sum())
-        + int(_known_at(me, occupied_points(k, MATCHED_PERCENT)).sum())
-        for _, k, _, _ in theirs
-    )
+    mine_every = occupied_points(me, MATCHED_PERCENT)
+    shared = sum(int(_known_at(k, mine_every).sum()) + int(_known_at(me, every).sum())
+                 for k, every in walls_of if len(every) >= 20)  # fmt: skip
     if shared < MIN_MATCHED_CELLS:
         return guess, 0.0
     total = float(w_mine.sum()) * len(theirs) + sum(float(w.sum()) for *_, w in theirs)
@@ -232,7 +227,7 @@ def register(
         grid = best + np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
         found = scores(grid)
         best = grid[int(np.argmax(found))]
-    score = float(found.max()) / (overlap(best)[1] or 1.0)
+    score = float(found.max()) / (overlap(best) or 1.0)
     return (at[0] + float(best[0]), at[1] + float(best[1]), theta), min(1.0, score)
 
 
@@ -264,7 +259,7 @@ MIN_MATCHED_CELLS = 50
 
 def _cell_values(robot: RobotMap, pts: Array) -> Array:
     """The cells of ``robot``'s map under ``pts`` (its origin's frame); unknown off the map."""
-    local = transformed(pts.astype(np.float64), relative(robot.origin, (0.0, 0.0, 0.0)))
+    local = transformed(pts.astype(np.float64), inverse(robot.origin))
     cells = np.floor(local / robot.resolution).astype(np.intp)
     rows, cols = robot.cells.shape
     inside = (cells[:, 0] >= 0) & (cells[:, 1] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] < rows)

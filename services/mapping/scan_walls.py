@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from services.foxglove_messages import message_class
+from services.foxglove_messages import message_class, quaternion_yaw
 from services.mapping.mapper import transformed
 
 Array = np.ndarray[Any, Any]
@@ -29,8 +29,7 @@ def scan_endpoints(payload: bytes) -> Array:
         (scan.end_angle - scan.start_angle) / (len(ranges) - 1)
     )
     ok = np.isfinite(ranges) & (ranges > 0.0)
-    q = scan.pose.orientation
-    yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+    yaw = quaternion_yaw(scan.pose.orientation)
     beams = np.stack((ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])), -1)
     ends = transformed(beams, (scan.pose.position.x, scan.pose.position.y, yaw))
     return ends.astype(np.float32)
