@@ -48,11 +48,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--latency measures one run: give --seed, not --seeds")
     runs = [one(args, seed) for seed in (range(args.seeds) if args.seeds else [args.seed])]
     if len(runs) > 1:
-        print(f"{'seed':>4} {'site map %':>10} {'at true starts %':>16} {'worst registered m':>18}")
+        print(f"{'seed':>4} {'site map %':>10} {'fitted %':>8} {'at true starts %':>16} "
+              f"{'worst registered m':>18}")  # fmt: skip
         for seed, s in enumerate(runs):
             site = s.get("site_map", {})
             worst = max((a["registered_m_deg"][0] for a in s["alignment"].values()), default=0.0)
             print(f"{seed:4} {100 * site.get('within_6_cm_of_a_wall', 0):10.1f} "
+                  f"{100 * site.get('fitted_within_6_cm', 0):8.1f} "
                   f"{100 * site.get('at_true_starts_within_6_cm', 0):16.1f} {worst:18.3f}")  # fmt: skip
         print(json.dumps({"seeds": runs}))
     return 0
@@ -81,7 +83,9 @@ def one(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     print(f"{args.robots} robots, seed {seed}, {s['wall_time_s']} s wall; site map: "
           f"{site.get('occupied_cells', 0)} occupied cells, "
           f"{100 * site.get('within_6_cm_of_a_wall', 0):.1f} % within 6 cm of a true wall "
-          f"({100 * site.get('at_true_starts_within_6_cm', 0):.1f} % with the maps at their "
+          f"({100 * site.get('fitted_within_6_cm', 0):.1f} % moved as a whole onto the walls, "
+          f"turned {site.get('fitted_turn_deg', 0):.2f} deg; "
+          f"{100 * site.get('at_true_starts_within_6_cm', 0):.1f} % with the maps at their "
           f"true starts); registered and merged in {s.get('site_merge_s', 0):.2f} s")  # fmt: skip
     own = s.get("robot_maps_within_6_cm", {})
     print("each robot's own map within 6 cm: "

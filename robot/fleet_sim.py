@@ -156,15 +156,21 @@ def _summarise(
     # Back into the true frame through the first robot, to score against the walls.
     shift = correction(placed[anchor], truth[anchor])
 
-    def near_walls(site: RobotMap) -> tuple[int, float]:
+    def near_walls(site: RobotMap, fit: Pose = (0.0, 0.0, 0.0)) -> tuple[int, float]:
         pts = occupied_points(site)
-        xy = transformed(pts, shift)
+        xy = transformed(transformed(pts, shift), fit)
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
         return len(pts), round(float(near.mean()), 4) if len(pts) else 0.0
 
     if site is not None:
         cells, within = near_walls(site)
         summary["site_map"] = {"occupied_cells": cells, "within_6_cm_of_a_wall": within}
+        # The site frame is the first robot's, which is off its true start by that robot's
+        # own start error (its compass's, a few tenths of a degree: 9 cm at 17 m). The site
+        # map moved as a whole onto the walls says how well the robots' maps fit each other.
+        fit = _fitted(world, transformed(occupied_points(site), shift))
+        summary["site_map"]["fitted_within_6_cm"] = near_walls(site, fit)[1]
+        summary["site_map"]["fitted_turn_deg"] = round(math.degrees(fit[2]), 3)
         # The same maps placed at their true starts: what registration could reach with
         # these maps (each robot's own frame is where its map started, a centimetre or two
         # off its true start).
@@ -197,6 +203,33 @@ def _summarise(
     summary["robot_maps_within_6_cm"] = own
     summary["messages"] = dict(station.counts.robots)
     return summary
+
+
+def _fitted(world: Any, pts: np.ndarray[Any, Any]) -> Pose:
+    """The rigid move (x, y metres, yaw rad, about the world's origin) that brings ``pts``
+    (N, 2) nearest the world's walls: Gauss-Newton on their distances, those past 6 cm left
+    out, differences of 0.1 mm and 0.1 mrad for the Jacobian."""
+    centre = pts.mean(axis=0) if len(pts) else np.zeros(2)
+
+    def distances(p: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+        xy = transformed(pts - centre, (p[0], p[1], p[2])) + centre
+        d: np.ndarray[Any, Any] = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)])
+        return d
+
+    p = np.zeros(3)
+    for _ in range(15 if len(pts) >= 3 else 0):
+        d = distances(p)
+        keep = d < 0.06
+        jac = np.stack([(distances(p + e)[keep] - d[keep]) / 1e-4 for e in np.eye(3) * 1e-4], 1)
+        step = np.linalg.lstsq(jac, -d[keep], rcond=None)[0]
+        p += step
+        if np.abs(step).max() < 1e-5:
+            break
+    c, s = math.cos(p[2]), math.sin(p[2])
+    # About the centre, then as a move about the origin: x -> R (x - c) + c + t.
+    tx = centre[0] - (c * centre[0] - s * centre[1]) + p[0]
+    ty = centre[1] - (s * centre[0] + c * centre[1]) + p[1]
+    return (float(tx), float(ty), float(p[2]))
 
 
 def _picture(site: RobotMap) -> bytes:

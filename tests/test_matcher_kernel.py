@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import services.mapping.interpolation as interpolation
 import services.mapping.matcher as matcher
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
@@ -44,7 +45,7 @@ def test_the_kernels_sums_are_numpys_on_random_maps_and_beams(dtype: type, bicub
     edge), every heading: the same sums to the last few bits, bilinear and bicubic."""
     assert kernel is not None
     compiled = kernel.sums_bicubic if bicubic else kernel.sums
-    sample = matcher._sample_bicubic if bicubic else matcher._sample
+    sample = interpolation.sample_bicubic if bicubic else interpolation.sample
     rng = np.random.default_rng(11)
     for trial in range(300):
         rows, cols = (int(v) for v in rng.integers(4, 60, 2))

@@ -129,6 +129,9 @@ class GridSettings:
     #: wall only where the endpoint field reaches this share of its local maximum, else as
     #: unknown (None: every such cell is a wall); see "What is published" above.
     wall_peak: float | None = None
+    #: Keep each cell's endpoint count, mean and spread (:attr:`OccupancyGrid.moments`), for
+    #: the matcher's last, sub-cell step (services/mapping/means.py).
+    endpoint_means: bool = False
     #: Fixed extent (min_x, min_y, max_x, max_y) in metres, or None to grow as needed.
     extent: tuple[float, float, float, float] | None = None
 
@@ -191,6 +194,12 @@ class OccupancyGrid:
         self.pyramid: list[Array] = [
             np.zeros((rows >> k, cols >> k), dtype=np.float32) for k in range(self.levels)
         ]
+        #: Per cell, of the endpoints in it: count, sums of (du, dv), of du^2, du dv, dv^2
+        #: (du, dv: column and row offsets from the cell's centre, in cells); None unless
+        #: ``endpoint_means``. Sums, so a window's update is exact and cheap.
+        self.moments: Array | None = (
+            np.zeros((rows, cols, 6)) if self.settings.endpoint_means else None
+        )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -214,10 +223,13 @@ class OccupancyGrid:
         evidence[bottom : bottom + rows, left : left + cols] = self.evidence
         hits = np.zeros_like(evidence)
         hits[bottom : bottom + rows, left : left + cols] = self.hits
+        moments = self.moments
         self.origin = (ox - left * res, oy - bottom * res)
         self._allocate(*evidence.shape)
         self.evidence = evidence
         self.hits = hits
+        if moments is not None and self.moments is not None:
+            self.moments[bottom : bottom + rows, left : left + cols] = moments
         if not self._deferred:
             self._refresh(0, 0, *self.shape)
 
@@ -293,6 +305,8 @@ class OccupancyGrid:
         window += lut[mask]
         np.clip(window, s.clamp_min, s.clamp_max, out=window)
         self._splat_hits(cells, r0, c0, r1, c1)
+        if self.moments is not None:
+            self._add_moments(cells)
         self.updates += 1
         if s.inhibition == "recurrent":
             # The paper's Fig. 3 read literally: the filtered grid replaces the evidence,
@@ -336,6 +350,18 @@ class OccupancyGrid:
         index = np.concatenate((iv * w + iu, iv * w + right, up * w + iu, up * w + right))
         weight = np.concatenate(((1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv))
         self.hits[r0:r1, c0:c1] += np.bincount(index, weight, minlength=h * w).reshape(h, w)
+
+    def _add_moments(self, cells: Array) -> None:
+        """Each endpoint's offset from its own cell's centre into that cell's moments."""
+        assert self.moments is not None
+        index = cells.astype(np.intp)
+        du, dv = (cells - index - 0.5).T
+        cols = self.shape[1]
+        # Summed per cell first (np.add.at on the grid is ten times slower).
+        cell, slot = np.unique(index[:, 1] * cols + index[:, 0], return_inverse=True)
+        terms = (np.ones_like(du), du, dv, du * du, du * dv, dv * dv)
+        sums = np.stack([np.bincount(slot, t, minlength=len(cell)) for t in terms], axis=1)
+        self.moments.reshape(-1, 6)[cell] += sums
 
     def refilter(self) -> None:
         """Recompute the inhibited map and the matching pyramid over the whole grid: what

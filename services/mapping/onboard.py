@@ -45,11 +45,18 @@ ROBOT_WHEELS = WheelSettings(scale_limits=(1.0, 1.0), overrule=False)
 #: scan cannot place the robot, the wheels can. Short pattern, seed 0, share of wall cells
 #: within 6 cm before and after: room 51 -> 70 %, hall strips 1 and 5 of 5 44-52 -> 81 % and
 #: 50 -> 79 %, hall-loop 29 -> 61 % (docs/mapping.md).
-URG_MATCH = MatchSettings(search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=0.0)
+#: Each match ends with five iterations on its walls' lines below a cell
+#: (services/mapping/means.py): the field's maxima sit on cell centres, and a robot driving
+#: up a hall strip fell 2.0 cm behind its map for good where the strip's end wall came
+#: into range (0.3 cm now; 0.78 -> 0.15 cm with the URG's range noise).
+URG_MATCH = MatchSettings(
+    search_deg=0.0, prior_weight_xy=3200.0, prior_weight_theta=0.0, line_iterations=5
+)
 URG_YOUNG_MATCH = dataclasses.replace(URG_MATCH, prior_weight_theta=6400.0)
 #: The URG's map publishes its walls where its beams end most (``wall_peak``, see
-#: services/mapping/grid.py): the room's URG map 70 -> 97 % of wall cells within 6 cm.
-URG_GRID = GridSettings(wall_peak=0.2)
+#: services/mapping/grid.py): the room's URG map 70 -> 97 % of wall cells within 6 cm. It
+#: keeps its endpoints' moments for the matches' lines (above).
+URG_GRID = GridSettings(wall_peak=0.2, endpoint_means=True)
 #: A robot that creeps is not taken for one standing (``StillSettings.creep``): the
 #: simulated hall's strips, five robots at seeds 0-3, their own maps within 6 cm 88.2-99.9 %
 #: -> 96.4-100 %, and placed at their true starts 92.4-97.4 % -> 95.5-97.9 % (docs/fleet.md).

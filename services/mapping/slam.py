@@ -49,8 +49,8 @@ class SlamSettings:
     odometry_edges: bool = False
     #: Odometry edge sigmas: floor plus a fraction of the distance driven (m, m/m, deg, deg/m).
     odometry_sigma: tuple[float, float, float, float] = (0.02, 0.1, 1.0, 5.0)
-    #: The odometry edge's Cauchy kernel scale (whitened units): wheels that report the
-    #: wrong way (fr079's, backing up) are outliers, not evidence.
+    #: The odometry edge's Cauchy scale (whitened): wheels that report the wrong way
+    #: (fr079's, backing up) are outliers, not evidence.
     odometry_kernel: float = 1.0
     loop_every: int = 3
     #: The nearest this many finished submaps are searched.
@@ -60,9 +60,8 @@ class SlamSettings:
     loop_window_m: float = 1.5
     loop_window_deg: float = 20.0
     loop_step_deg: float = 1.0
-    #: A closure is accepted when its score reaches this share of the score the keyframe
-    #: had against its own submap (scores depend on the sensor's noise), and at least
-    #: ``loop_min_score``.
+    #: A closure is accepted when its score reaches this share of the keyframe's against
+    #: its own submap (scores depend on the sensor's noise), and ``loop_min_score``.
     loop_score_share: float = 0.9
     loop_min_score: float = 0.3
     #: A submap is searched only if this share of the scan falls on it at the estimate.
@@ -77,8 +76,8 @@ class SlamSettings:
     rebuild_per_scan: int = 50
     #: Keyframe scans kept for rebuilding the map (:class:`KeyframeScans`: 5,000 are 80 MB).
     max_keyframe_scans: int = 5000
-    #: Finished submaps kept for the loop search (a URG's is a few hundred kB); beyond, the
-    #: oldest are dropped, and the places only they mapped are no longer recognised.
+    #: Finished submaps kept for the loop search (a URG's is a few hundred kB); the oldest
+    #: beyond are dropped, and places only they mapped are no longer recognised.
     max_submaps: int = 400
     #: Scan poses kept for the trajectory (thinned beyond, :class:`Thinned`).
     max_scan_poses: int = 50_000
@@ -251,7 +250,8 @@ class SlamMapper:
         self.stats.keyframes += 1
         # Submaps: a new one every half submap; each keyframe goes into the two newest.
         if not self.submaps or len(self.submaps[-1].keyframes) >= st.submap_keyframes // 2:
-            self.submaps.append(Submap(k, OccupancyGrid(self.grid_settings)))
+            bare = dataclasses.replace(self.grid_settings, endpoint_means=False)  # the field only
+            self.submaps.append(Submap(k, OccupancyGrid(bare)))
             if len(self.submaps) > st.max_submaps:
                 del self.submaps[0]
         own = self.submaps[-2] if len(self.submaps) > 1 else self.submaps[-1]
