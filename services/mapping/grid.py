@@ -130,7 +130,8 @@ class GridSettings:
     #: unknown (None: every such cell is a wall); see "What is published" above.
     wall_peak: float | None = None
     #: Keep each cell's endpoint count, mean and spread (:attr:`OccupancyGrid.moments`), for
-    #: the matcher's last, sub-cell step (services/mapping/means.py).
+    #: the matcher's last, sub-cell step (services/mapping/means.py). 48 bytes a cell, twice
+    #: the other layers together: the 20 x 25 m hall at 4 cm is 15 MB more.
     endpoint_means: bool = False
     #: Fixed extent (min_x, min_y, max_x, max_y) in metres, or None to grow as needed.
     extent: tuple[float, float, float, float] | None = None
