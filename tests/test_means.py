@@ -86,8 +86,9 @@ def test_random_moments_and_points_give_a_finite_pose_within_the_step_limit() ->
         moments[..., 1:3] -= 1.5
         pts = rng.uniform(-0.6, 0.6, (int(rng.integers(0, 300)), 2))
         guess = (float(rng.uniform(0.6, 0.9)), float(rng.uniform(0.6, 0.9)), 0.3)
+        weights = (float(rng.uniform(0, 1e4)), 0.0)
         x, y, th = means.refine(moments, (0.0, 0.0), 0.04, pts, guess, prior=guess,
-                                weights=(float(rng.uniform(0, 1e4)), 0.0), iterations=5)  # fmt: skip
+                                weights=weights, iterations=5)  # fmt: skip
         assert all(map(math.isfinite, (x, y, th)))
         assert math.hypot(x - guess[0], y - guess[1]) <= means.MAX_MOVE_CELLS * 0.04 + 1e-12
         assert th == guess[2]

@@ -74,8 +74,9 @@ class MatchSettings:
     #: Prior weights (dimensionless cost per m^2 and per rad^2, scaled by beam count).
     prior_weight_xy: float = 0.0
     prior_weight_theta: float = 0.0
-    #: Final iterations on the finest level with bicubic interpolation (see services/mapping/interpolation.py):
-    #: 0.4 ms each for 682 beams, so off by default and on for long static runs.
+    #: Final iterations on the finest level with bicubic interpolation (see
+    #: services/mapping/interpolation.py): 0.4 ms each for 682 beams, so off by default and
+    #: on for long static runs.
     bicubic_iterations: int = 0
     #: Last iterations on the walls' lines below a cell (services/mapping/means.py), on a
     #: map that keeps its endpoints' moments (``GridSettings.endpoint_means``).
