@@ -156,20 +156,23 @@ def _summarise(
     # Back into the true frame through the first robot, to score against the walls.
     shift = correction(placed[anchor], truth[anchor])
 
-    def near_walls(site: RobotMap, fit: Pose = (0.0, 0.0, 0.0)) -> tuple[int, float]:
-        pts = occupied_points(site)
-        xy = transformed(transformed(pts, shift), fit)
+    def true_walls(site: RobotMap) -> np.ndarray[Any, Any]:
+        """The site map's occupied cells in the true frame (N, 2)."""
+        return transformed(occupied_points(site), shift)
+
+    def near_walls(xy: np.ndarray[Any, Any]) -> float:
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
-        return len(pts), round(float(near.mean()), 4) if len(pts) else 0.0
+        return round(float(near.mean()), 4) if len(xy) else 0.0
 
     if site is not None:
-        cells, within = near_walls(site)
-        summary["site_map"] = {"occupied_cells": cells, "within_6_cm_of_a_wall": within}
+        walls = true_walls(site)
+        summary["site_map"] = {"occupied_cells": len(walls),
+                               "within_6_cm_of_a_wall": near_walls(walls)}  # fmt: skip
         # The site frame is the first robot's, which is off its true start by that robot's
         # own start error (its compass's, a few tenths of a degree: 9 cm at 17 m). The site
         # map moved as a whole onto the walls says how well the robots' maps fit each other.
-        fit = _fitted(world, transformed(occupied_points(site), shift))
-        summary["site_map"]["fitted_within_6_cm"] = near_walls(site, fit)[1]
+        fit = _fitted(world, walls)
+        summary["site_map"]["fitted_within_6_cm"] = near_walls(transformed(walls, fit))
         summary["site_map"]["fitted_turn_deg"] = round(math.degrees(fit[2]), 3)
         # The same maps placed at their true starts: what registration could reach with
         # these maps (each robot's own frame is where its map started, a centimetre or two
@@ -178,8 +181,8 @@ def _summarise(
         at_truth = {r: compose(placed[anchor], relative(truth[anchor], truth[r])) for r in maps}
         if maps:
             summary["site_map"]["at_true_starts_within_6_cm"] = near_walls(
-                merge(maps, at_truth, site.resolution)
-            )[1]
+                true_walls(merge(maps, at_truth, site.resolution))
+            )
         atomic_write(out / "site_map.png", _picture(site))
     summary["alignment"] = {
         r: {"configured_m_deg": [round(v, 4) for v in error(configured, r)],
@@ -225,11 +228,9 @@ def _fitted(world: Any, pts: np.ndarray[Any, Any]) -> Pose:
         p += step
         if np.abs(step).max() < 1e-5:
             break
-    c, s = math.cos(p[2]), math.sin(p[2])
-    # About the centre, then as a move about the origin: x -> R (x - c) + c + t.
-    tx = centre[0] - (c * centre[0] - s * centre[1]) + p[0]
-    ty = centre[1] - (s * centre[0] + c * centre[1]) + p[1]
-    return (float(tx), float(ty), float(p[2]))
+    # About the centre, as a move about the origin: x -> R (x - c) + c + t.
+    about = (float(centre[0] + p[0]), float(centre[1] + p[1]), float(p[2]))
+    return compose(about, (-float(centre[0]), -float(centre[1]), 0.0))
 
 
 def _picture(site: RobotMap) -> bytes:

@@ -185,7 +185,8 @@ def register(
     theta = guess[2] if heading is None else heading
     at = (guess[0], guess[1], theta)
     me = _placed(robot, at)
-    mine = _thinned(occupied_points(me, MATCHED_PERCENT))  # in the site frame, at the guess
+    mine_every = occupied_points(me, MATCHED_PERCENT)  # in the site frame, at the guess
+    mine = _thinned(mine_every)
     if len(mine) < 20:
         return guess, 0.0
     # Each other map on its own lattice, not resampled onto the site's: nearest-cell
@@ -205,7 +206,6 @@ def register(
                    for _, k, pts, w in theirs)  # fmt: skip
 
     # Counted on every wall cell, not the thinned ones (a strip's map has 9,000).
-    mine_every = occupied_points(me, MATCHED_PERCENT)
     shared = sum(int(_known_at(k, mine_every).sum()) + int(_known_at(me, every).sum())
                  for k, every in walls_of if len(every) >= 20)  # fmt: skip
     if shared < MIN_MATCHED_CELLS:
