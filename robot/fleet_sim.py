@@ -7,9 +7,11 @@ off). When every robot is done, the robots' maps are merged into one site map. E
 frame is placed by its start pose as a user would configure it (the true one, off by a
 drawn 10-20 cm; its heading the compass's, within 0.5 degrees), then registered by matching
 against the others' maps
-(:mod:`services.mapping.merge`). The summary compares the site map with the hall's true
-walls and each placement with the truth, and counts each robot's traffic and the latency
-from a robot's reading to the base station's viewers.
+(:mod:`services.mapping.merge`). The summary puts the site frame on the true frame by every
+robot's start (least squares), then compares the site map with the hall's true walls and
+each placement with its true start (and both again through the first robot's start alone),
+and counts each robot's traffic and the latency from a robot's reading to the base
+station's viewers.
 """
 
 from __future__ import annotations
@@ -141,54 +143,59 @@ def _summarise(
 ) -> dict[str, Any]:
     placed = {**configured, **station.placements}
     scores = station.match_scores
-    # The site frame is the first robot's as configured: compare relative placements.
-    anchor = robots[0]
-
-    def error(poses: dict[str, Pose], robot: str) -> tuple[float, float]:
-        got = relative(poses[anchor], poses[robot])
-        want = relative(truth[anchor], truth[robot])
-        d = relative(want, got)
-        return math.hypot(d[0], d[1]), abs(math.degrees(d[2]))
-
     world = scenario("hall", seed).world
+    maps = {r: decode_grid(p) for r, p in station.maps.items() if r in truth}
     summary: dict[str, Any] = {"robots": len(robots), "exit_codes": codes,
                                "wall_time_s": round(wall_s, 1)}  # fmt: skip
-    # Back into the true frame through the first robot, to score against the walls.
-    shift = correction(placed[anchor], truth[anchor])
+    # The site frame onto the true frame by every robot's start (least squares), as
+    # trajectory benchmarks align an estimate before scoring it; the first robot's start
+    # alone would count that one robot's compass (its map turns with it) as every robot's
+    # error. Both are reported.
+    anchor = robots[0]
+    to_truth = _aligned({r: placed[r] for r in robots}, truth)
+    first = correction(placed[anchor], truth[anchor])
+    centre = np.mean([placed[r][:2] for r in robots], axis=0)
 
-    def true_walls(site: RobotMap) -> np.ndarray[Any, Any]:
-        """The site map's occupied cells in the true frame (N, 2)."""
-        return transformed(occupied_points(site), shift)
+    def off(poses: dict[str, Pose], robot: str, move: Pose) -> list[float]:
+        """How far ``robot``'s pose, moved into the true frame, is from its true start."""
+        d = relative(truth[robot], compose(move, poses[robot]))
+        return [round(math.hypot(d[0], d[1]), 4), round(abs(math.degrees(d[2])), 4)]
 
     def near_walls(xy: np.ndarray[Any, Any]) -> float:
         near = world.distance_to_surfaces(np.c_[xy, np.full(len(xy), 0.3)]) <= 0.06
         return round(float(near.mean()), 4) if len(xy) else 0.0
 
     if site is not None:
-        walls = true_walls(site)
-        summary["site_map"] = {"occupied_cells": len(walls),
-                               "within_6_cm_of_a_wall": near_walls(walls)}  # fmt: skip
-        # The site frame is the first robot's, which is off its true start by that robot's
-        # own start error (its compass's, a few tenths of a degree: 9 cm at 17 m). The site
-        # map moved as a whole onto the walls says how well the robots' maps fit each other.
+        cells = occupied_points(site)
+        walls = transformed(cells, to_truth)
+        summary["site_map"] = {
+            "occupied_cells": len(cells),
+            "within_6_cm_of_a_wall": near_walls(walls),
+            # The site frame's own error (the configured starts', on average): how far and
+            # how much the alignment moves the robots' starts' centroid.
+            "site_frame_off_m": round(math.dist(centre, transformed(centre[None], to_truth)[0]), 4),
+            "site_frame_turn_deg": round(math.degrees(to_truth[2]), 3),
+            "anchored_on_first_within_6_cm": near_walls(transformed(cells, first)),
+        }  # fmt: skip
+        # Moved as a whole onto the walls (the best rigid move): how well the robots' maps
+        # fit each other, whatever frame they are in.
         fit = _fitted(world, walls)
         summary["site_map"]["fitted_within_6_cm"] = near_walls(transformed(walls, fit))
         summary["site_map"]["fitted_turn_deg"] = round(math.degrees(fit[2]), 3)
         # The same maps placed at their true starts: what registration could reach with
         # these maps (each robot's own frame is where its map started, a centimetre or two
         # off its true start).
-        maps = {r: decode_grid(p) for r, p in station.maps.items() if r in truth}
-        at_truth = {r: compose(placed[anchor], relative(truth[anchor], truth[r])) for r in maps}
         if maps:
             summary["site_map"]["at_true_starts_within_6_cm"] = near_walls(
-                true_walls(merge(maps, at_truth, site.resolution))
+                occupied_points(merge(maps, {r: truth[r] for r in maps}, site.resolution))
             )
         atomic_write(out / "site_map.png", _picture(site))
     summary["alignment"] = {
-        r: {"configured_m_deg": [round(v, 4) for v in error(configured, r)],
-            "registered_m_deg": [round(v, 4) for v in error(placed, r)],
+        r: {"configured_m_deg": off(configured, r, (0.0, 0.0, 0.0)),
+            "registered_m_deg": off(placed, r, to_truth),
+            "registered_from_first_m_deg": off(placed, r, first),
             "score": round(scores.get(r, 0.0), 3)}
-        for r in robots[1:] if r in station.placements
+        for r in robots if r == anchor or r in station.placements
     }  # fmt: skip
     # Per second of the robot's simulated mission (the simulator runs faster than that).
     traffic = {}
@@ -206,6 +213,23 @@ def _summarise(
     summary["robot_maps_within_6_cm"] = own
     summary["messages"] = dict(station.counts.robots)
     return summary
+
+
+def _aligned(placed: dict[str, Pose], truth: dict[str, Pose]) -> Pose:
+    """The rigid move (about the origin) that brings the ``placed`` starts' positions
+    nearest the ``truth``'s in the least-squares sense (Horn's closed form in the plane);
+    with one robot, the move that puts its placement on its true start."""
+    robots = [r for r in placed if r in truth]
+    if len(robots) < 2:
+        return correction(placed[robots[0]], truth[robots[0]]) if robots else (0.0, 0.0, 0.0)
+    p = np.array([placed[r][:2] for r in robots])
+    q = np.array([truth[r][:2] for r in robots])
+    pc, qc = p.mean(axis=0), q.mean(axis=0)
+    h = (p - pc).T @ (q - qc)
+    turn = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    c, s = math.cos(turn), math.sin(turn)
+    t = qc - np.array([[c, -s], [s, c]]) @ pc
+    return (float(t[0]), float(t[1]), turn)
 
 
 def _fitted(world: Any, pts: np.ndarray[Any, Any]) -> Pose:

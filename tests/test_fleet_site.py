@@ -175,3 +175,32 @@ def test_a_base_station_restarted_mid_mission_has_the_site_map_back_from_the_rob
     assert site is not None
     occupied = (site.cells >= 65) & (site.cells != 255)
     assert int(occupied.sum()) >= 60  # the wall is in the site map
+
+
+def test_the_site_frame_is_put_on_the_truth_by_every_robots_start() -> None:
+    """The fleet's score aligns the site frame on all the robots' starts at once (least
+    squares over their positions): a site frame moved by 0.39 m and 0.5° is found again
+    exactly; with 2 cm of scatter on the five starts and every heading 0.3° off (the
+    compasses', which the maps turn with), to 0.05° and 1 cm, the headings not counted. One
+    robot: its own start."""
+    import math
+    import random
+
+    from robot.fleet_sim import _aligned
+    from services.mapping.corrections import inverse
+    from services.mapping.mapper import compose
+
+    rng = random.Random(7)
+    truth = {f"r{k}": (2.5 + 5.0 * k, 3.0 + rng.uniform(-1, 1), 0.0) for k in range(5)}
+    move = (0.3, -0.25, math.radians(0.5))  # the site frame onto the true one
+    placed = {r: compose(inverse(move), p) for r, p in truth.items()}
+    found = _aligned(placed, truth)
+    assert math.hypot(found[0] - move[0], found[1] - move[1]) < 1e-9
+    assert abs(found[2] - move[2]) < 1e-12
+    scattered = {r: (x + rng.gauss(0, 0.02), y + rng.gauss(0, 0.02), th + math.radians(0.3))
+                 for r, (x, y, th) in placed.items()}  # fmt: skip
+    found = _aligned(scattered, truth)
+    assert abs(math.degrees(found[2] - move[2])) < 0.05  # 0.017°: not the headings' 0.3°
+    assert math.hypot(found[0] - move[0], found[1] - move[1]) < 0.01
+    one = _aligned({"r1": placed["r0"]}, {"r1": truth["r0"]})
+    assert compose(one, placed["r0"]) == pytest.approx(truth["r0"])

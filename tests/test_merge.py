@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.mapping import merge
-from services.mapping.mapper import transformed
+from services.mapping.mapper import relative, transformed
 from services.mapping.merge import UNKNOWN, RobotMap, place, register
 from services.mapping.scan_walls import scan_endpoints, wall_direction
 
@@ -130,14 +130,19 @@ def test_the_walls_direction_is_found_below_a_cell(turn_deg: float) -> None:
 
 def test_the_scans_walls_correct_a_compass_half_a_degree_off() -> None:
     """Two robots' maps of one corridor; the second's configured heading 0.6° off (a
-    compass's error). Its scans' walls give the heading back to within 0.05°, and its
-    placement with it; with no scans it keeps the compass's."""
+    compass's error). Its scans' walls give its heading relative to the first back to within
+    0.05°, and its placement with it; with no scans it keeps the compass's."""
     west, east = corridor_map("west"), corridor_map("east")
     walls = {"west": _room_scans(0.0, seed=3), "east": _room_scans(0.0, seed=4)}
     configured = {"west": (0.0, 0.0, 0.0), "east": (0.05, -0.04, math.radians(0.6))}
     placed, scores = place({"west": west, "east": east}, configured, ["west", "east"], walls)
-    assert abs(math.degrees(placed["east"][2])) < 0.05, placed
-    assert math.hypot(*placed["east"][:2]) < 0.02 and scores["east"] > 0.8, placed
+    between = relative(placed["west"], placed["east"])  # truly the same frame
+    assert abs(math.degrees(between[2])) < 0.05, placed
+    assert math.hypot(*between[:2]) < 0.02 and scores["east"] > 0.8, placed
+    # Both moved as one onto their configured starts on average: the site frame is where
+    # both starts say (0.3° and 2.5 / -2 cm here), not the first robot's alone.
+    assert math.degrees(placed["west"][2]) == pytest.approx(0.3, abs=0.03), placed
+    assert placed["west"][:2] == pytest.approx((0.025, -0.02), abs=0.01), placed
     kept, _ = place({"west": west, "east": east}, configured, ["west", "east"])
     assert kept["east"][2] == configured["east"][2]
     # Walls turned 20° from the first robot's are other walls, not a compass 20° off.

@@ -285,10 +285,12 @@ def place(
     order: list[str],
     walls_seen: dict[str, Array] | None = None,
 ) -> tuple[dict[str, Pose], dict[str, float]]:
-    """Every robot's placement in the site frame (the first in ``order`` stays as
-    configured), and its match's score. Each robot in turn is registered against those
-    placed before it (one not yet registered is still decimetres off and would pull the
-    match away), then once against all the others, within :data:`REFINE_M`.
+    """Every robot's placement in the site frame, and its match's score. Each robot in turn
+    is registered against those placed before it (the first in ``order`` as configured; one
+    not yet registered is still decimetres off and would pull the match away), then once
+    against all the others, within :data:`REFINE_M`. Those registered, and the first, are
+    then moved together onto their configured starts on average (:func:`_on_every_start`);
+    a robot whose match is not trusted keeps its configured start.
 
     ``walls_seen``: each robot's scan endpoints on its own map's walls (its frame), from
     which its heading relative to the first robot's is measured (:func:`wall_direction`);
@@ -327,7 +329,27 @@ def place(
                                search_m=REFINE_M)  # fmt: skip
         if score >= MIN_MATCH_SCORE:
             placed[robot], scores[robot] = pose, score
-    return placed, scores
+    held = done[:1] + [r for r in done[1:] if scores.get(r, 0.0) >= MIN_MATCH_SCORE]
+    return _on_every_start(placed, configured, held), scores
+
+
+def _on_every_start(placed: dict[str, Pose], configured: dict[str, Pose],
+                    held: list[str]) -> dict[str, Pose]:  # fmt: skip
+    """The placements of the robots ``held`` together by their maps moved as one so that,
+    on average, they lie on their configured starts: the site frame is where every start
+    says (each a tape's 10-20 cm, each heading a compass's few tenths of a degree), not the
+    first robot's alone. Turned by the mean of the headings' differences (the starts'
+    positions, 5 m apart with 15 cm errors, would say the turn to half a degree), about
+    the placements' centroid, then moved onto the configured starts' centroid."""
+    if len(held) < 2:
+        return placed
+    turn = math.atan2(sum(math.sin(configured[r][2] - placed[r][2]) for r in held),
+                      sum(math.cos(configured[r][2] - placed[r][2]) for r in held))  # fmt: skip
+    centre = np.mean([placed[r][:2] for r in held], axis=0)
+    target = np.mean([configured[r][:2] for r in held], axis=0)
+    about = (float(target[0]), float(target[1]), turn)
+    move = compose(about, (-float(centre[0]), -float(centre[1]), 0.0))
+    return {r: compose(move, p) if r in held else p for r, p in placed.items()}
 
 
 #: A heading from the scans' walls this far or farther from the compass's is not taken: the
