@@ -37,7 +37,14 @@ from services.export import atomic_write, default_out_dir
 from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
 from services.mapping.mapper import Pose, compose, relative, transformed
-from services.mapping.merge import OCCUPIED_PERCENT, RobotMap, decode_grid, merge, occupied_points
+from services.mapping.merge import (
+    MIN_MATCH_SCORE,
+    OCCUPIED_PERCENT,
+    RobotMap,
+    decode_grid,
+    merge,
+    occupied_points,
+)
 from services.mapping.merge import UNKNOWN as UNKNOWN_PERCENT
 
 SITE = "sim"
@@ -147,14 +154,16 @@ def _summarise(
     maps = {r: decode_grid(p) for r, p in station.maps.items() if r in truth}
     summary: dict[str, Any] = {"robots": len(robots), "exit_codes": codes,
                                "wall_time_s": round(wall_s, 1)}  # fmt: skip
-    # The site frame onto the true frame by every robot's start (least squares), as
-    # trajectory benchmarks align an estimate before scoring it; the first robot's start
-    # alone would count that one robot's compass (its map turns with it) as every robot's
-    # error. Both are reported.
+    # The site frame onto the true frame by the starts of the robots registered together
+    # (least squares), as trajectory benchmarks align an estimate before scoring it; the
+    # first robot's start alone would count that one robot's compass (its map turns with
+    # it) as every robot's error. Both are reported. A robot left at its configured start
+    # (its match not trusted) is not one body with the others: it is scored, not aligned on.
     anchor = robots[0]
-    to_truth = _aligned({r: placed[r] for r in robots}, truth)
+    held = [r for r in robots if r == anchor or scores.get(r, 0.0) >= MIN_MATCH_SCORE]
+    to_truth = _aligned({r: placed[r] for r in held}, truth)
     first = correction(placed[anchor], truth[anchor])
-    centre = np.mean([placed[r][:2] for r in robots], axis=0)
+    centre = np.mean([placed[r][:2] for r in held], axis=0)
 
     def off(poses: dict[str, Pose], robot: str, move: Pose) -> list[float]:
         """How far ``robot``'s pose, moved into the true frame, is from its true start."""
