@@ -2,10 +2,10 @@
 
 The robot turns on the spot (left side backward, right side forward) while the compass is
 sampled; the wheel encoders say when it has turned far enough (``turns`` full turns, a
-little over one so the fit sees every heading). Do it where the robot will work, with
-the motors, servos and battery in their final places: they are the hard iron being
-measured. The result goes to the state directory (``[compass] calibration_file``) and is
-loaded by every later run.
+little over two: every heading, each seen twice, :data:`TURNS`). Do it where the robot
+will work, with the motors, servos and battery in their final places: they are the hard
+iron being measured. The result goes to the state directory (``[compass]
+calibration_file``) and is loaded by every later run.
 
 :class:`CalibrationSpin` is the procedure without the waiting, so the ``robotd calibrate
 compass`` command (blocking) and the daemon (asyncio, before its first sweep) share it.
@@ -31,10 +31,11 @@ log = logging.getLogger("robotd.calibrate")
 #: Full turns of the spin, and the pause between readings (s). The fit's hard-iron offset is
 #: good to the compass's noise over the square root of the readings, and a tenth of a
 #: microtesla off a 25 µT field is 0.23° of heading at the worst heading. With 1.25 turns
-#: read at 20 Hz (100 readings) the simulated robots' offsets were 0.06 µT off (rms, 40
-#: robots; 0.15 µT the worst), and a robot's map turned with its compass's error at its
-#: start heading (0.28° there: its map 80 % within 6 cm, docs/fleet.md). 2.25 turns at the
-#: QMC5883L's 50 Hz take about twice as long and read about four times as many.
+#: read at 20 Hz (100 readings) the simulated robots' offsets were 0.066 / 0.055 µT off
+#: (rms, 40 robots; 0.19 µT the worst), and a robot's map turned with its compass's error
+#: at its start heading (0.28° at worst: its map 80 % within 6 cm, docs/fleet.md). 2.25
+#: turns at the QMC5883L's 50 Hz take about twice as long and read 439: 0.037 / 0.021 µT
+#: (0.08 µT the worst).
 TURNS = 2.25
 SAMPLE_INTERVAL_S = 0.02
 
