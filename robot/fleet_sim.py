@@ -38,10 +38,10 @@ from services.mapping.corrections import correction
 from services.mapping.files import FREE, OCCUPIED, UNKNOWN
 from services.mapping.mapper import Pose, compose, relative, transformed
 from services.mapping.merge import (
-    MIN_MATCH_SCORE,
     OCCUPIED_PERCENT,
     RobotMap,
     decode_grid,
+    held_together,
     merge,
     occupied_points,
 )
@@ -160,10 +160,9 @@ def _summarise(
     # it) as every robot's error. Both are reported. A robot left at its configured start
     # (its match not trusted) is not one body with the others: it is scored, not aligned on.
     anchor = robots[0]
-    held = [r for r in robots if r == anchor or scores.get(r, 0.0) >= MIN_MATCH_SCORE]
+    held = held_together(robots, scores)
     to_truth = _aligned({r: placed[r] for r in held}, truth)
     first = correction(placed[anchor], truth[anchor])
-    centre = np.mean([placed[r][:2] for r in held], axis=0)
 
     def off(poses: dict[str, Pose], robot: str, move: Pose) -> list[float]:
         """How far ``robot``'s pose, moved into the true frame, is from its true start."""
@@ -177,6 +176,7 @@ def _summarise(
     if site is not None:
         cells = occupied_points(site)
         walls = transformed(cells, to_truth)
+        centre = np.mean([placed[r][:2] for r in held], axis=0)
         summary["site_map"] = {
             "occupied_cells": len(cells),
             "within_6_cm_of_a_wall": near_walls(walls),

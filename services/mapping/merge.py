@@ -329,8 +329,14 @@ def place(
                                search_m=REFINE_M)  # fmt: skip
         if score >= MIN_MATCH_SCORE:
             placed[robot], scores[robot] = pose, score
-    held = done[:1] + [r for r in done[1:] if scores.get(r, 0.0) >= MIN_MATCH_SCORE]
-    return _on_every_start(placed, configured, held), scores
+    return _on_every_start(placed, configured, held_together(done, scores)), scores
+
+
+def held_together(order: list[str], scores: dict[str, float]) -> list[str]:
+    """The robots that :func:`place` holds as one rigid body: the first in ``order`` and
+    every other whose match scored :data:`MIN_MATCH_SCORE` or more (the rest stay at their
+    configured starts)."""
+    return order[:1] + [r for r in order[1:] if scores.get(r, 0.0) >= MIN_MATCH_SCORE]
 
 
 def _on_every_start(placed: dict[str, Pose], configured: dict[str, Pose],
