@@ -2,10 +2,10 @@
 
 The robot turns on the spot (left side backward, right side forward) while the compass is
 sampled; the wheel encoders say when it has turned far enough (``turns`` full turns, a
-little over one so the fit sees every heading). Do it where the robot will work, with
-the motors, servos and battery in their final places: they are the hard iron being
-measured. The result goes to the state directory (``[compass] calibration_file``) and is
-loaded by every later run.
+little over two: every heading, each seen twice, :data:`TURNS`). Do it where the robot
+will work, with the motors, servos and battery in their final places: they are the hard
+iron being measured. The result goes to the state directory (``[compass]
+calibration_file``) and is loaded by every later run.
 
 :class:`CalibrationSpin` is the procedure without the waiting, so the ``robotd calibrate
 compass`` command (blocking) and the daemon (asyncio, before its first sweep) share it.
@@ -28,6 +28,17 @@ from services.workers import DeviceWorker
 
 log = logging.getLogger("robotd.calibrate")
 
+#: Full turns of the spin, and the pause between readings (s). The fit's hard-iron offset is
+#: good to the compass's noise over the square root of the readings, and a tenth of a
+#: microtesla off a 25 µT field is 0.23° of heading at the worst heading. With 1.25 turns
+#: read at 20 Hz (100 readings) the simulated robots' offsets were 0.066 / 0.055 µT off
+#: (rms, 40 robots; 0.19 µT the worst), and a robot's map turned with its compass's error
+#: at its start heading (0.28° at worst: its map 80 % within 6 cm, docs/fleet.md). 2.25
+#: turns at the QMC5883L's 50 Hz take about twice as long and read 439: 0.037 / 0.021 µT
+#: (0.08 µT the worst).
+TURNS = 2.25
+SAMPLE_INTERVAL_S = 0.02
+
 
 class CalibrationError(RuntimeError):
     """The calibration could not be done; the message says what is missing."""
@@ -37,7 +48,7 @@ class CalibrationSpin:
     """One calibration: :meth:`start`, then :meth:`sample` until it says done, :meth:`finish`."""
 
     def __init__(
-        self, robot: Robot, *, turns: float = 1.25, speed: float = 0.4, timeout_s: float = 60.0
+        self, robot: Robot, *, turns: float = TURNS, speed: float = 0.4, timeout_s: float = 60.0
     ) -> None:
         if robot.compass is None:
             raise CalibrationError(f"no compass: {robot.problems.get('compass')}")
@@ -100,10 +111,10 @@ class CalibrationSpin:
 def calibrate_compass(
     robot: Robot,
     *,
-    turns: float = 1.25,
+    turns: float = TURNS,
     speed: float = 0.4,
     timeout_s: float = 60.0,
-    sample_interval_s: float = 0.05,
+    sample_interval_s: float = SAMPLE_INTERVAL_S,
 ) -> tuple[CompassCalibration, Path, int]:
     """Blocking: spin, fit and save; returns the calibration, where it went, and readings used."""
     spin = CalibrationSpin(robot, turns=turns, speed=speed, timeout_s=timeout_s)
@@ -122,9 +133,9 @@ async def calibrate_compass_async(
     robot: Robot,
     i2c: DeviceWorker,
     *,
-    turns: float = 1.25,
+    turns: float = TURNS,
     speed: float = 0.4,
-    sample_interval_s: float = 0.05,
+    sample_interval_s: float = SAMPLE_INTERVAL_S,
 ) -> CompassCalibration:
     """The same spin inside the daemon: each reading on the I2C worker, never on the loop."""
     spin = CalibrationSpin(robot, turns=turns, speed=speed)

@@ -238,8 +238,8 @@ def _parser() -> argparse.ArgumentParser:
     compass.add_argument(
         "--turns",
         type=_number(0.5, 10.0),
-        default=1.25,
-        help="full turns to make, 0.5..10 (default 1.25)",
+        default=None,
+        help="full turns to make, 0.5..10 (default: robot/calibrate.py's TURNS, 2.25)",
     )
     compass.add_argument(
         "--speed",
@@ -399,11 +399,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "run":
             return _run_daemon(config, robot, args)
         if args.command == "calibrate":
-            from robot.calibrate import CalibrationError, calibrate_compass
+            from robot.calibrate import TURNS, CalibrationError, calibrate_compass
 
             try:
                 calibration, path, samples = calibrate_compass(
-                    robot, turns=args.turns, speed=args.speed
+                    robot, turns=TURNS if args.turns is None else args.turns, speed=args.speed
                 )
             except CalibrationError as exc:
                 print(f"robotd: compass calibration failed: {exc}", file=sys.stderr)

@@ -90,6 +90,7 @@ class Daemon:
             self.i2c,
             metres_per_tick=enc.metres_per_tick,
             track_width_m=enc.track_width_m,
+            drive=robot.drive,
         )
         self.guard = ObstacleGuard(
             robot.drive,

@@ -94,7 +94,8 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
         try:  # one damaged message (a renamed key, a flipped bit) costs that message only
             if topic == "/raw/wheels":
                 if "left" in m:
-                    estimator.wheels(int(m["left"]), int(m["right"]))
+                    driving = bool(m.get("driving", False))  # older recordings: none
+                    estimator.wheels(int(m["left"]), int(m["right"]), driving=driving)
                 history.append(estimator.pose(int(m["stamp_ns"])))
             elif topic == "/raw/compass":
                 if m.get("reset"):
@@ -114,7 +115,8 @@ def replay(path: Path, out_dir: Path, *, config: Config | None = None) -> dict[s
                 urg = UrgScan(np.asarray(m["values_mm"], dtype=np.int64), m["timestamp_ms"], angles)
                 px, py, pyaw = (float(v) for v in m["odometry_pose"])
                 taken_ns = int(m.get("taken_ns", m["stamp_ns"]))  # older recordings: arrival
-                urg_map.add(Scan(urg.ranges_m, angles, taken_ns / 1e9), (px, py, pyaw))
+                spinning = bool(m.get("spinning", False))  # older recordings: none
+                urg_map.add(Scan(urg.ranges_m, angles, taken_ns / 1e9), (px, py, pyaw), spinning)
                 urg_map.close_loops()  # as the daemon does, after each scan's match
             elif topic == "/sweep/step":
                 point = _point(m, history, filter_, head)

@@ -13,6 +13,16 @@ the wheels say nothing about the yaw, and a coarse encoder (20 slots: one tick o
 is 4° of yaw on the default robot) leaves the last turn a few degrees off, so τ drops to
 ``stationary_time_constant_s`` and the compass takes over within a second.
 
+Once the robot has stood for ``STANDING_READINGS`` compass readings with no tick and no
+drive command between them, the yaw is the compass's mean since then: a one-state Kalman filter whose prior is the
+yaw it stopped with (``stopped_heading_sigma_deg``, a tick or so) and whose readings are
+``compass_noise_deg`` each, so after n readings the estimate is off by about
+``compass_noise_deg / √n`` (0.7° / √15 = 0.18° after the mission's 1.5 s settle, against
+0.31° rms with τ = 0.3 s). Its gain never falls below ``dt / standing_time_constant_s``, so a
+compass that changes while the robot stands (a disturbance that comes and goes) is followed
+within that time. A station's sweep stands minutes, and a 1.6 cm error at 3 m on every point
+of it is 0.31° of yaw: this is where the cloud's accuracy is won.
+
 :class:`PoseHistory` keeps timestamped poses and interpolates between them, so each point
 uses the robot's pose at the time its samples were taken.
 
@@ -36,6 +46,9 @@ class Pose:
     x_m: float
     y_m: float
     yaw_rad: float
+    #: The motors commanded to spin on the spot (wheels opposite): the body turns before the
+    #: first encoder tick says so, 4 degrees of yaw on the default robot.
+    spinning: bool = False
 
 
 def wrap(rad: float) -> float:
@@ -70,7 +83,22 @@ class DiffDriveOdometry:
 
 
 class PoseEstimator:
-    """Wheel odometry with its yaw fused with the compass (complementary filter)."""
+    """Wheel odometry with its yaw fused with the compass (complementary filter; the
+    compass's mean while standing).
+
+    :param compass_time_constant_s: τ while the wheels turn.
+    :param stationary_time_constant_s: τ in the first readings after the wheels stop.
+    :param compass_noise_deg: one compass reading's heading noise, 1 σ (0.2-0.3 µT RMS on a
+        25 µT horizontal field is 0.5-0.7°).
+    :param stopped_heading_sigma_deg: how far off the yaw may be when the robot stops, 1 σ
+        (the wheels' last turn: one encoder tick is 4° of yaw on the default robot).
+    :param standing_time_constant_s: the longest the standing mean remembers.
+    """
+
+    #: Compass readings in a row with no wheel tick between them before the robot counts as
+    #: standing (0.3 s at 10 Hz). Driving slowly, a 20 ms wheel update often sees no tick;
+    #: a 0.1 s compass interval always sees one while the robot moves at all.
+    STANDING_READINGS = 3
 
     def __init__(
         self,
@@ -78,6 +106,9 @@ class PoseEstimator:
         *,
         compass_time_constant_s: float = 2.0,
         stationary_time_constant_s: float = 0.3,
+        compass_noise_deg: float = 0.7,
+        stopped_heading_sigma_deg: float = 3.0,
+        standing_time_constant_s: float = 10.0,
         x_m: float = 0.0,
         y_m: float = 0.0,
         yaw_rad: float | None = None,
@@ -85,16 +116,27 @@ class PoseEstimator:
         self.odometry = odometry
         self.tau_s = compass_time_constant_s
         self.stationary_tau_s = stationary_time_constant_s
+        self.standing_tau_s = standing_time_constant_s
+        self._reading_var = math.radians(compass_noise_deg) ** 2
+        self._stopped_var = math.radians(stopped_heading_sigma_deg) ** 2
         #: True while the last wheel update saw no tick: the wheels say nothing about yaw.
         self.stationary = True
         self.x_m, self.y_m = x_m, y_m
         #: None until the first compass reading (or a given start yaw) sets it.
         self.yaw_rad = yaw_rad
         self._last_compass_ns: int | None = None
+        self._ticked = False  # a wheel tick or a drive command since the last compass reading
+        self._quiet = 0  # compass readings in a row with neither between them
+        #: The standing mean's variance (rad²); None while the robot moves.
+        self._variance: float | None = None
 
-    def wheels(self, left_ticks: int, right_ticks: int) -> None:
+    def wheels(self, left_ticks: int, right_ticks: int, *, driving: bool = False) -> None:
+        """New total tick counts. ``driving``: the motors were commanded since the last
+        update; a correction of a degree or two turns the robot by less than a tick, and
+        the standing mean must not average the headings before and after it."""
         distance, turn = self.odometry.step(left_ticks, right_ticks)
         self.stationary = distance == 0.0 and turn == 0.0
+        self._ticked = self._ticked or not self.stationary or driving
         yaw = self.yaw_rad or 0.0
         mid = yaw + turn / 2.0
         self.x_m += distance * math.cos(mid)
@@ -103,20 +145,35 @@ class PoseEstimator:
 
     def compass(self, yaw_rad: float, stamp_ns: int) -> None:
         """A compass yaw (already converted from heading and declination)."""
+        moved, self._ticked = self._ticked, False
+        self._quiet = 0 if moved else self._quiet + 1
+        if moved:
+            self._variance = None
         if self.yaw_rad is None:
+            # The first reading (or the first after reset_yaw) is the heading; standing,
+            # the readings after it are averaged with it.
             self.yaw_rad = wrap(yaw_rad)
             self._last_compass_ns = stamp_ns
+            self._variance = None if moved else self._reading_var
             return
         dt = 0.0 if self._last_compass_ns is None else (stamp_ns - self._last_compass_ns) / 1e9
         self._last_compass_ns = stamp_ns
-        # Standing still, the wheels carry no heading information (and a coarse encoder
-        # leaves its last turn a few degrees off): the compass takes over quickly.
-        tau = self.stationary_tau_s if self.stationary else self.tau_s
-        weight = min(1.0, max(0.0, dt) / tau)
+        if self._variance is None and self._quiet >= self.STANDING_READINGS:
+            self._variance = self._stopped_var
+        if self._variance is not None:
+            # Standing: the mean of the readings since the robot stopped (Kalman gain).
+            gain = self._variance / (self._variance + self._reading_var)
+            self._variance *= 1.0 - gain
+            weight = max(gain, max(0.0, dt) / self.standing_tau_s)
+        else:
+            # Standing still, the wheels carry no heading information (and a coarse encoder
+            # leaves its last turn a few degrees off): the compass takes over quickly.
+            tau = self.stationary_tau_s if self.stationary else self.tau_s
+            weight = min(1.0, max(0.0, dt) / tau)
         self.yaw_rad = wrap(self.yaw_rad + weight * wrap(yaw_rad - self.yaw_rad))
 
-    def pose(self, stamp_ns: int) -> Pose:
-        return Pose(stamp_ns, self.x_m, self.y_m, self.yaw_rad or 0.0)
+    def pose(self, stamp_ns: int, *, spinning: bool = False) -> Pose:
+        return Pose(stamp_ns, self.x_m, self.y_m, self.yaw_rad or 0.0, spinning)
 
 
 class PoseHistory:
@@ -188,4 +245,5 @@ class PoseHistory:
             a.x_m + f * (b.x_m - a.x_m),
             a.y_m + f * (b.y_m - a.y_m),
             wrap(a.yaw_rad + f * wrap(b.yaw_rad - a.yaw_rad)),
+            a.spinning or b.spinning,
         )

@@ -15,6 +15,7 @@ import math
 from drivers.compass import Compass
 from drivers.encoder import WheelEncoder
 from drivers.errors import SensorError
+from drivers.motors import DriveBase
 from services.odometry import DiffDriveOdometry, Pose, PoseEstimator, PoseHistory
 from services.recording import NullRecorder, RawRecorder
 from services.workers import DeviceWorker
@@ -34,8 +35,12 @@ class PoseService:
         track_width_m: float,
         wheel_period_s: float = 0.02,
         compass_period_s: float = 0.1,
+        drive: DriveBase | None = None,
     ) -> None:
         self.left, self.right, self.compass, self.i2c = left, right, compass, i2c
+        #: The motors: commanded to move is moving, whether or not a wheel has ticked yet.
+        self.drive = drive
+        self._moves = 0
         self.estimator = PoseEstimator(DiffDriveOdometry(metres_per_tick, track_width_m))
         self.history = PoseHistory()
         self.wheel_period_s = wheel_period_s
@@ -91,11 +96,19 @@ class PoseService:
         now_ns = self._now_ns()
         if self.left is not None and self.right is not None:
             left, right = self.left.ticks, self.right.ticks
-            self.recorder.record("/raw/wheels", now_ns, {"left": left, "right": right})
-            self.estimator.wheels(left, right)
+            driving = spinning = False
+            if self.drive is not None:  # a command since the last update counts too
+                driving = self.drive.is_moving or self.drive.moves != self._moves
+                self._moves = self.drive.moves
+                spinning = self.drive.left_speed * self.drive.right_speed < 0
+            self.recorder.record(
+                "/raw/wheels", now_ns, {"left": left, "right": right, "driving": driving}
+            )
+            self.estimator.wheels(left, right, driving=driving)
         else:
+            spinning = False
             self.recorder.record("/raw/wheels", now_ns, {})
-        pose = self.estimator.pose(now_ns)
+        pose = self.estimator.pose(now_ns, spinning=spinning)
         self.history.append(pose)
         self.last_update_s = asyncio.get_running_loop().time()
         return pose

@@ -16,7 +16,8 @@ Topics:
 * ``/robotd/config``: the configuration as TOML, first in every file;
 * ``/raw/lidar``: every LIDAR-Lite sample: station, step, attempt, distance (None on a
   failure), signal strength, status/reason;
-* ``/raw/servo``: every pan/tilt command; ``/raw/wheels``: encoder ticks at every pose update;
+* ``/raw/servo``: every pan/tilt command; ``/raw/wheels``: encoder ticks at every pose update
+  (and whether the motors were commanded since the last);
   ``/raw/compass``: every heading read (degrees) with its raw field (uT) when there is one;
 * ``/raw/nmea``: every chunk read from the GPS port, as received;
 * ``/raw/urg``: every URG-04LX scan (values in mm, under 20 = error code) with the

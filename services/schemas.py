@@ -116,7 +116,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "/raw/wheels": _message(
         "robotd.WheelTicks",
         "Both encoders' cumulative ticks at a pose update (empty without encoders)",
-        {"left": _INT, "right": _INT},
+        {
+            "left": _INT,
+            "right": _INT,
+            "driving": {**_BOOL, "description": "the motors commanded since the last update"},
+        },
         required=[],
     ),
     "/raw/compass": _message(
@@ -144,6 +148,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "taken_ns": {**_INT, "description": "when the scan was taken, host clock (ns)"},
             "steps": {**_array(_INT, 4), "description": "amin, amax, ares, afrt"},
             "odometry_pose": {**_POSE, "description": "x m, y m, yaw rad, at taken_ns"},
+            "spinning": {**_BOOL, "description": "the motors spinning the robot on the spot"},
         },
         required=["values_mm", "timestamp_ms", "steps", "odometry_pose"],
     ),

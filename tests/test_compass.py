@@ -207,3 +207,33 @@ def test_a_qmc_in_standby_times_out_instead_of_repeating_its_last_sample() -> No
     with pytest.raises(SensorTimeout, match="data-ready never set"):
         compass.read_field()
     assert timing.now_s - start <= compass.ready_timeout_s + compass.poll_s + 1e-9
+
+
+def test_the_default_spin_reads_enough_for_a_tenth_of_a_degree() -> None:
+    """The hard-iron fit is good to the noise over the root of the readings. 2.25 turns at
+    the QMC5883L's 50 Hz (about 440 readings, ``robot/calibrate.py``'s default) against
+    1.25 turns at 20 Hz (100, the old one), 0.3 µT of noise on a 25 µT field, 100 spins
+    each (fixed seed): the offset's rms error 0.069 -> 0.040 µT (0.09° of heading at
+    worst)."""
+    import numpy as np
+
+    from robot.calibrate import SAMPLE_INTERVAL_S, TURNS
+
+    rng = np.random.default_rng(3)
+
+    def rms_offset_error(turns: float, readings: int) -> float:
+        errors = []
+        for _ in range(100):
+            a = rng.uniform(0, 2 * math.pi) + np.linspace(0, turns * 2 * math.pi, readings)
+            x = 30 + 25 * np.cos(a) + rng.normal(0, 0.3, readings)
+            y = -12 + 25 * np.sin(a) + rng.normal(0, 0.3, readings)
+            c = fit_calibration(list(zip(x.tolist(), y.tolist(), strict=True)))
+            errors.append(math.hypot(c.offset_x_ut - 30, c.offset_y_ut + 12))
+        return float(np.sqrt(np.mean(np.square(errors))))
+
+    # The simulated robots' spins read 100 then, 439 now (their daemons' logs).
+    assert TURNS == 2.25 and SAMPLE_INTERVAL_S == 0.02
+    old = rms_offset_error(1.25, 100)
+    new = rms_offset_error(TURNS, 440)
+    assert new < 0.05 < old, (old, new)
+    assert new < 0.6 * old

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from services.odometry import DiffDriveOdometry, Pose, PoseEstimator, PoseHistory, wrap
@@ -83,3 +84,71 @@ def test_pose_history_path_is_every_fifth_pose_until_it_fills() -> None:
     for k in range(100):
         history.append(Pose(k, float(k), 0.0, 0.0))
     assert [row[1] for row in history.path()] == [float(k) for k in range(0, 100, 5)]
+
+
+def _stand(est: PoseEstimator, readings: list[float], start_ns: int) -> None:
+    """The robot standing: a wheel update every 20 ms, a compass reading every 100 ms."""
+    left, right = est.odometry._last or (0, 0)
+    for k, yaw in enumerate(readings):
+        for _ in range(5):
+            est.wheels(left, right)
+        est.compass(yaw, start_ns + int(k * 0.1e9))
+
+
+def test_standing_the_yaw_is_the_compass_mean_since_the_robot_stopped() -> None:
+    """After a turn the wheels leave the yaw a tick off (4 deg); standing, the estimate comes
+    to the mean of the readings (0.7 deg each), not a 0.3 s average of the last few."""
+    rng = np.random.default_rng(5)
+    truth = 0.5
+    errors_mean, errors_old = [], []
+    for _ in range(200):
+        est = PoseEstimator(DiffDriveOdometry(TICK, TRACK), yaw_rad=truth + math.radians(4))
+        est.wheels(0, 0)
+        est.wheels(3, -3)  # the last ticks of a turn
+        readings = (truth + np.radians(0.7) * rng.standard_normal(18)).tolist()
+        _stand(est, readings, 0)
+        assert est.yaw_rad is not None
+        errors_mean.append(math.degrees(wrap(est.yaw_rad - truth)))
+        # What a 0.3 s time constant alone gives from the same readings.
+        yaw = truth + math.radians(4)
+        for r in readings:
+            yaw += 0.1 / 0.3 * (r - yaw)
+        errors_old.append(math.degrees(yaw - truth))
+    rms = float(np.sqrt(np.mean(np.square(errors_mean))))
+    # 15 readings averaged (the first three are the robot counting as stopped): 0.7/sqrt(15).
+    assert rms == pytest.approx(0.7 / math.sqrt(15), rel=0.2)
+    assert rms < 0.65 * float(np.sqrt(np.mean(np.square(errors_old))))
+
+
+def test_a_standing_robot_follows_a_compass_that_changes_within_its_time_constant() -> None:
+    est = PoseEstimator(DiffDriveOdometry(TICK, TRACK), yaw_rad=0.0)
+    est.wheels(0, 0)
+    _stand(est, [0.0] * 600, 0)  # a minute: the mean's gain is down to its floor
+    _stand(est, [0.1] * 300, int(60e9))  # the field moves 0.1 rad (a motor nearby)
+    assert est.yaw_rad == pytest.approx(0.1 * (1 - math.exp(-3)), abs=0.01)  # 30 s = 3 tau
+
+
+def test_a_tick_ends_the_standing_mean_and_a_reset_starts_one_at_the_next_reading() -> None:
+    est = PoseEstimator(DiffDriveOdometry(TICK, TRACK), compass_time_constant_s=2.0, yaw_rad=0.0)
+    est.wheels(0, 0)
+    _stand(est, [0.0] * 100, 0)
+    est.wheels(10, 10)  # driving: the compass pulls by dt / 2 s again
+    est.compass(0.2, int(10.0e9))
+    assert est.yaw_rad == pytest.approx(0.2 * 0.1 / 2.0)
+    _stand(est, [0.2] * 5, int(10.1e9))  # stopped
+    est.yaw_rad = None  # PoseService.reset_yaw after a calibration, then a reading at once
+    est.compass(0.3, int(20e9))
+    _stand(est, [0.1], int(20.1e9))
+    assert est.yaw_rad == pytest.approx(0.2)  # the mean of the two
+
+
+def test_a_drive_command_without_a_tick_still_ends_the_standing_mean() -> None:
+    """A 2 deg correction turns the robot by less than a tick: the mean must start again,
+    not average the old heading with the new one."""
+    est = PoseEstimator(DiffDriveOdometry(TICK, TRACK), yaw_rad=0.0)
+    est.wheels(0, 0)
+    _stand(est, [0.0] * 50, 0)
+    est.wheels(0, 0, driving=True)
+    est.compass(0.035, int(5.0e9))
+    _stand(est, [0.035] * 5, int(5.1e9))  # stood 0.5 s at the new heading
+    assert est.yaw_rad == pytest.approx(0.035, abs=0.002)

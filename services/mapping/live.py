@@ -163,11 +163,14 @@ class LiveMapping:
         st: Any = mapper.stats  # the pose graph's (only it closes loops)
         return closed, st.loops_accepted, st.loops_rejected, st.rebuilds
 
-    async def map_urg_scan(self, scan: Scan, odometry: Pose, stamp_ns: int) -> Pose:
+    async def map_urg_scan(
+        self, scan: Scan, odometry: Pose, stamp_ns: int, *, spinning: bool = False
+    ) -> Pose:
         """One URG scan, taken at the odometry + compass pose ``odometry``, into its map (on
         the worker), then the due loop search as a call of its own; the map and its path
-        to the viewers once a second, and at once after a closure. The scan's map pose."""
-        corrected = await self.worker.call(self.urg.add, scan, odometry)
+        to the viewers once a second, and at once after a closure. The scan's map pose.
+        ``spinning``: the motors were spinning the robot on the spot when it was taken."""
+        corrected = await self.worker.call(self.urg.add, scan, odometry, spinning)
         if self.stream is not None and self.urg.mapped:
             # What the map took in, where it put it: a viewer sees the scan on the map, and
             # a base station the walls it is made of (services/fleet.py sends it at 1 Hz).
@@ -215,6 +218,7 @@ class LiveMapping:
             taken_ns = clock.host_ns(scan.timestamp_ms, stamp_ns)
             here = pose.pose_at(taken_ns)
             odometry = (here.x_m, here.y_m, here.yaw_rad)
+            spinning = here.spinning  # the body turns before the first tick shows it
             self.recorder.record(
                 "/raw/urg",
                 stamp_ns,
@@ -224,10 +228,14 @@ class LiveMapping:
                     "taken_ns": taken_ns,
                     "steps": [params.amin, params.amax, params.ares, params.afrt],
                     "odometry_pose": list(odometry),
+                    "spinning": spinning,
                 },
             )
             await self.map_urg_scan(
-                Scan(scan.ranges_m, scan.angles_rad, taken_ns / 1e9), odometry, stamp_ns
+                Scan(scan.ranges_m, scan.angles_rad, taken_ns / 1e9),
+                odometry,
+                stamp_ns,
+                spinning=spinning,
             )
             await asyncio.sleep(period_s)
 

@@ -231,12 +231,20 @@ class RobotScanMapper:
     def grid(self) -> OccupancyGrid | None:
         return None if self.mapper is None else self.mapper.grid
 
-    def add(self, scan: Scan, pose: Pose) -> Pose:
-        """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose."""
+    def add(self, scan: Scan, pose: Pose, spinning: bool = False) -> Pose:
+        """Match ``scan`` taken at the odometry + compass ``pose``; the matched pose.
+
+        ``spinning``: the motors were spinning the robot on the spot. The body then turns
+        before the first encoder tick moves the pose (a tick is 4 degrees of yaw on the
+        default robot): a scan at the start of a turn, its pose unmoved, would count as
+        still and go into the map that far round."""
         self.mapped = False
-        still = self.last_pose is not None and abs(
-            math.remainder(pose[2] - self.last_pose[2], math.tau)
-        ) <= math.radians(self.max_turn_deg)
+        still = (
+            not spinning
+            and self.last_pose is not None
+            and abs(math.remainder(pose[2] - self.last_pose[2], math.tau))
+            <= math.radians(self.max_turn_deg)
+        )
         self._steady = self._steady + 1 if still else 0
         if self.mapper is None and self._steady < self.steady_scans:
             # The map starts only once the robot holds its heading: the first scan fixes
