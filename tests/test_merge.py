@@ -102,6 +102,31 @@ def test_where_the_maps_say_nothing_along_a_corridor_the_match_says_so() -> None
     assert score >= merge.MIN_MATCH_SCORE
 
 
+def test_a_wall_on_ground_the_other_map_saw_through_counts_against_the_match(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A plain corridor with one short wall across it (a door's frame at x 3 m, 0.24 m of
+    it), seen by both robots. Slid along the corridor, more of the long walls meet: scored
+    on walls meeting walls alone, that outweighs losing the frame, and the match slides
+    18 cm off. The frame landing on ground the other robot saw through (free) counts
+    against the slide, so the match stays on it (three robots in the hall: site map 53.0
+    -> 71.5 %). It does not undo the pull of more overlap: from 0.3 m the other way, the
+    match still slides to the search's edge."""
+    west, east = corridor_map("west"), corridor_map("east")
+    for m, (x0, x1) in ((west, (0.0, 4.0)), (east, (2.0, 6.0))):
+        m.cells[:, :] = UNKNOWN
+        m.cells[_c(0.4) : _c(4.4), _c(x0) : _c(x1)] = 0
+        m.cells[_c(0.4), _c(x0) : _c(x1)] = 100
+        m.cells[_c(4.4) - 1, _c(x0) : _c(x1)] = 100
+        m.cells[_c(4.4) - 1 - _c(0.24) : _c(4.4) - 1, _c(3.0)] = 100  # the frame
+    guess = (0.3, -0.05, 0.0)
+    found, _ = register(east, west, guess)
+    assert math.hypot(*found[:2]) < 0.01, found
+    monkeypatch.setattr(merge, "FREE_PENALTY", 0.0)
+    slid, _ = register(east, west, guess)
+    assert slid[0] < -0.1, slid  # the test can tell
+
+
 def _room_scans(turn_deg: float, seed: int) -> np.ndarray:
     """Scan endpoints on the walls of a 10 x 6 m room and a pillar, 1 cm of range noise,
     seen from a frame turned ``turn_deg`` from the room's axes."""

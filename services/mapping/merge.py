@@ -22,7 +22,7 @@ import numpy as np
 
 from services.foxglove_messages import message_class, quaternion_yaw
 from services.mapping.corrections import inverse
-from services.mapping.files import OCCUPIED_THRESH
+from services.mapping.files import FREE_THRESH, OCCUPIED_THRESH
 from services.mapping.mapper import Pose, compose, transformed
 from services.mapping.scan_walls import wall_direction
 
@@ -123,11 +123,26 @@ STEPS = ((SEARCH_M, 0.04), (0.03, 0.01), (0.01, 0.005))
 BEND_M = 5.0
 
 
+#: A wall of one map on ground the other map saw through (free, and more than
+#: :data:`FREE_MARGIN_M` from its walls: the maps' own scatter is 2-5 cm) scores this much
+#: against the match. With walls scoring only where they met walls, a strip slid along the
+#: hall's long walls onto its neighbour's ground scored more the more it overlapped: three
+#: robots at seed 0, r2 was placed 22 cm west of its true place (score 0.74; 0.98 at the
+#: truth). Offline on the same inputs (docs/fleet.md): 0.25 (margin 6 or 10 cm) gives
+#: five robots' placements at seeds 0-7 unchanged and three robots' site map 53.0 -> 71.5 %;
+#: 0.5 or 1.0 lose up to two points at five robots (seeds 0 and 4), a 4 cm margin one.
+FREE_PENALTY = 0.25
+FREE_MARGIN_M = 0.10
+#: A known cell under this (percent) is free: map_server's free threshold, as map.pgm's.
+FREE_PERCENT = round(FREE_THRESH * 100)
+
+
 @dataclass
 class WallField:
     """How near each point of a map is to its walls: exp(-d^2 / 2 sigma^2) of the distance d
-    to the nearest cell at :data:`MATCHED_PERCENT` or more, 0 on free and unknown ground far
-    from them; sampled between cell centres bilinearly, so it is smooth below a cell."""
+    to the nearest cell at :data:`MATCHED_PERCENT` or more; -:data:`FREE_PENALTY` on free
+    ground more than :data:`FREE_MARGIN_M` from them, 0 on unknown ground; sampled between
+    cell centres bilinearly, so it is smooth below a cell."""
 
     values: Array
     origin: Pose
@@ -138,7 +153,9 @@ class WallField:
         sigma_m = sigma_m or WALL_SIGMA_M
         walls = (robot.cells >= MATCHED_PERCENT) & (robot.cells != UNKNOWN)
         distance = cv2.distanceTransform((~walls).astype(np.uint8), cv2.DIST_L2, 5)
-        values = np.exp(-((distance * robot.resolution) ** 2) / (2 * sigma_m**2))
+        distance_m = distance * robot.resolution
+        values = np.exp(-(distance_m**2) / (2 * sigma_m**2))
+        values[(robot.cells < FREE_PERCENT) & (distance_m > FREE_MARGIN_M)] = -FREE_PENALTY
         return cls(values.astype(np.float32), robot.origin, robot.resolution)
 
     def sample(self, pts: Array, shifts: Array) -> Array:
