@@ -40,3 +40,50 @@ def test_drive_sets_pwm_and_stops_on_close(pin_factory: MockFactory) -> None:
     drive.close()
     for pin in (17, 27, 22, 23):
         assert pin_factory.pin(pin).state == 0
+
+
+def test_the_motors_command_reaches_the_pose_before_a_wheel_ticks(
+    pin_factory: MockFactory,
+) -> None:
+    """The pose service asks the drive base at every update: a command since the last one
+    ends the compass's standing mean, and a spin on the spot marks the pose, so the URG map
+    keeps the scan out (the body turns before the first tick). Both go into the recording
+    for replay."""
+    import asyncio
+    from typing import Any
+
+    from services.pose import PoseService
+    from services.workers import DeviceWorker
+
+    left, right = WheelEncoder(5, 6), WheelEncoder(19, 26, invert=True)
+    drive = DriveBase(17, 27, 22, 23)
+    recorded: list[dict[str, Any]] = []
+
+    class Recorder:
+        def record(self, topic: str, stamp_ns: int, message: dict[str, Any]) -> None:
+            if topic == "/raw/wheels":
+                recorded.append(message)
+
+    async def updates() -> list[tuple[bool, bool]]:
+        pose = PoseService(left, right, None, DeviceWorker("i2c", inline=True),
+                           metres_per_tick=0.01, track_width_m=0.15, drive=drive)  # fmt: skip
+        pose.recorder = Recorder()  # type: ignore[assignment]
+        pose.estimator.yaw_rad = 0.0
+        seen = []
+        for command in ("stand", "spin", "pulse", "stand"):
+            if command == "spin":
+                drive.drive(-0.3, 0.3)
+            elif command == "pulse":  # forward, stopped again before the next update
+                drive.drive(0.3, 0.3)
+                drive.stop()
+            update = pose.update_wheels()
+            seen.append((recorded[-1]["driving"], update.spinning))
+        return seen
+
+    try:
+        assert asyncio.run(updates()) == [(False, False), (True, True), (True, False),
+                                          (False, False)]  # fmt: skip
+    finally:
+        drive.close()
+        left.close()
+        right.close()
