@@ -14,9 +14,9 @@ is 4° of yaw on the default robot) leaves the last turn a few degrees off, so �
 ``stationary_time_constant_s`` and the compass takes over within a second.
 
 Once the robot has stood for ``STANDING_READINGS`` compass readings with no tick and no
-drive command between them, the yaw is the compass's mean since then: a one-state Kalman filter whose prior is the
-yaw it stopped with (``stopped_heading_sigma_deg``, a tick or so) and whose readings are
-``compass_noise_deg`` each, so after n readings the estimate is off by about
+drive command between them, the yaw is the compass's mean since then: a one-state Kalman
+filter whose prior is the yaw it stopped with (``stopped_heading_sigma_deg``, a tick or so)
+and whose readings are ``compass_noise_deg`` each, so after n readings the estimate is off by about
 ``compass_noise_deg / √n`` (0.7° / √15 = 0.18° after the mission's 1.5 s settle, against
 0.31° rms with τ = 0.3 s). Its gain never falls below ``dt / standing_time_constant_s``, so a
 compass that changes while the robot stands (a disturbance that comes and goes) is followed
@@ -95,8 +95,8 @@ class PoseEstimator:
     :param standing_time_constant_s: the longest the standing mean remembers.
     """
 
-    #: Compass readings in a row with no wheel tick between them before the robot counts as
-    #: standing (0.3 s at 10 Hz). Driving slowly, a 20 ms wheel update often sees no tick;
+    #: Compass readings in a row with no wheel tick and no drive command between them before
+    #: the robot counts as standing (0.3 s at 10 Hz). Driving slowly, a 20 ms wheel update often sees no tick;
     #: a 0.1 s compass interval always sees one while the robot moves at all.
     STANDING_READINGS = 3
 
@@ -164,7 +164,7 @@ class PoseEstimator:
             # Standing: the mean of the readings since the robot stopped (Kalman gain).
             gain = self._variance / (self._variance + self._reading_var)
             self._variance *= 1.0 - gain
-            weight = max(gain, max(0.0, dt) / self.standing_tau_s)
+            weight = min(1.0, max(gain, max(0.0, dt) / self.standing_tau_s))
         else:
             # Standing still, the wheels carry no heading information (and a coarse encoder
             # leaves its last turn a few degrees off): the compass takes over quickly.
