@@ -154,7 +154,8 @@ class PoseEstimator:
             # the readings after it are averaged with it.
             self.yaw_rad = wrap(yaw_rad)
             self._last_compass_ns = stamp_ns
-            self._variance = None if moved else self._reading_var
+            if not moved:
+                self._variance = self._reading_var
             return
         dt = 0.0 if self._last_compass_ns is None else (stamp_ns - self._last_compass_ns) / 1e9
         self._last_compass_ns = stamp_ns

@@ -94,9 +94,10 @@ class PoseService:
 
     def update_wheels(self) -> Pose:
         now_ns = self._now_ns()
+        spinning = False
         if self.left is not None and self.right is not None:
             left, right = self.left.ticks, self.right.ticks
-            driving = spinning = False
+            driving = False
             if self.drive is not None:  # a command since the last update counts too
                 driving = self.drive.is_moving or self.drive.moves != self._moves
                 self._moves = self.drive.moves
@@ -106,7 +107,6 @@ class PoseService:
             )
             self.estimator.wheels(left, right, driving=driving)
         else:
-            spinning = False
             self.recorder.record("/raw/wheels", now_ns, {})
         pose = self.estimator.pose(now_ns, spinning=spinning)
         self.history.append(pose)

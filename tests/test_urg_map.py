@@ -11,8 +11,7 @@ import pytest
 from robot.sim.scanner import SimScanner, urg_angles
 from robot.sim.scenarios import scenario
 from services.mapping.mapper import Mapper, Pose, Scan
-
-POSE = (1.6, 1.2, math.radians(15.0))
+from tests.test_mapping import POSE
 
 
 def urg_mapped(
