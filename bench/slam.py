@@ -109,7 +109,7 @@ class Mapped:
 
     trajectory: np.ndarray[Any, Any]
     seconds: np.ndarray[Any, Any]
-    extra: dict[str, int]
+    extra: dict[str, float]
     #: The map (the graph's is built from its optimised keyframes only when asked).
     grid: Callable[[], OccupancyGrid]
 
@@ -129,7 +129,8 @@ def map_scans(
         slam = SlamMapper(sensor_offset=sensor_offset, start=start)
         for s in scans:
             slam.add(s.scan, s.odometry if odometry else None)
-        extra = {"loops_accepted": slam.stats.loops_accepted,
+        final_s = slam.finish()
+        extra = {"final_optimisation_s": round(final_s, 2), "loops_accepted": slam.stats.loops_accepted,
                  "loops_rejected": slam.stats.loops_rejected,
                  "keyframes": slam.stats.keyframes}  # fmt: skip
         return Mapped(slam.trajectory(), slam.stats.seconds.array()[:, 0], extra, slam.build_map)

@@ -239,7 +239,7 @@ def _parser() -> argparse.ArgumentParser:
         "--turns",
         type=_number(0.5, 10.0),
         default=None,
-        help="full turns to make, 0.5..10 (default: robot/calibrate.py's TURNS, 2.25)",
+        help="full turns to make, 0.5..10 (default: robot/calibrate.py's TURNS, a little over two)",
     )
     compass.add_argument(
         "--speed",

@@ -73,6 +73,7 @@ def map_log(
     if progress is not None:
         _progress(progress, log, mapped, mapper.pose)
         progress.write("\n")
+    final_s = mapper.finish() if use_graph else 0.0
     wall = time.perf_counter() - started
     if use_graph:
         final_grid = mapper.build_map()
@@ -84,6 +85,7 @@ def map_log(
             "loop_closures_accepted": mapper.stats.loops_accepted,
             "loop_closures_rejected": mapper.stats.loops_rejected,
             "map_rebuilds": mapper.stats.rebuilds,
+            "final_optimisation_s": round(final_s, 3),
         }
     else:
         final_grid = mapper.grid

@@ -186,3 +186,31 @@ def test_a_long_rebuild_runs_over_the_next_scans_on_a_map_of_the_keyframes_near_
     end = scans[-1][1]
     assert math.hypot(x - end[0], y - end[1]) < 0.05
     assert abs(math.degrees(math.remainder(yaw - end[2], 2 * math.pi))) < 1.0
+
+    # The final optimisation (robotd map's, at the log's end) moves the keyframes to the
+    # graph's optimum, which iSAM2's incremental estimate is not quite: a fresh solve from
+    # iSAM2's estimate lowers the cost, from the finished one it finds nothing to gain.
+    import gtsam
+
+    graph = slam.isam.getFactorsUnsafe()
+
+    def values(poses: list[Pose]) -> Any:
+        out = gtsam.Values()
+        for k, p in enumerate(poses):
+            out.insert(k, gtsam.Pose2(*p))
+        return out
+
+    def gain(poses: list[Pose]) -> float:
+        start = values(poses)
+        solved = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
+        return float(graph.error(start) - graph.error(solved))
+
+    incremental = float(graph.error(values(slam.estimates)))
+    to_gain = gain(slam.estimates)  # 3 % of the cost, on this drive
+    assert to_gain > 0.01 * incremental
+    assert slam.finish() >= 0.0
+    final = float(graph.error(values(slam.estimates)))
+    assert final < incremental
+    assert gain(slam.estimates) < 1e-3 * to_gain
+    x, y, _ = slam.trajectory()[-1, 1:]
+    assert math.hypot(x - end[0], y - end[1]) < 0.05

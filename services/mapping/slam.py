@@ -11,7 +11,11 @@ search (every heading and offset in a window, on the coarsest, max-pooled level)
 above ``loop_score_share`` of the keyframe's score against its own submap. A closure is an
 edge under a Cauchy kernel, so one false closure cannot fold the map; iSAM2 (Kaess et al.
 2012) updates the graph. A closure that moves the robot far rebuilds the front end's map
-from the optimised keyframes. Every scan's pose is kept relative to its keyframe.
+from the optimised keyframes. Every scan's pose is kept relative to its keyframe. When a
+log ends, :meth:`SlamMapper.finish` solves every factor at once.
+
+Why one module: the graph, the submaps, the loop search's bookkeeping and the rebuild all
+share one keyframe list and one iSAM2; the parts that stand alone are their own modules.
 """
 
 from __future__ import annotations
@@ -332,11 +336,7 @@ class SlamMapper:
         if added:
             for _ in range(3):
                 self.isam.update()
-            result = self.isam.calculateEstimate()
-            self.estimates = [
-                (p.x(), p.y(), p.theta())
-                for p in (result.atPose2(j) for j in range(len(self.estimates)))
-            ]
+            self.estimates = self._poses(self.isam.calculateEstimate())
             self._follow(k)
 
     def _follow(self, k: int) -> None:
@@ -388,6 +388,27 @@ class SlamMapper:
         )
 
     # ------------------------------------------------------------------ results
+
+    def finish(self) -> float:
+        """The final optimisation when a log ends (Cartographer runs one when a trajectory
+        finishes): every factor at once by Levenberg-Marquardt from iSAM2's estimate, which
+        relinearises only what moved past its thresholds and on Intel ends up to 0.24 m and
+        6 degrees from the optimum (docs/mapping.md). The keyframes move there, so
+        :meth:`trajectory` and :meth:`build_map` are the optimum's; the seconds it took."""
+        started = time.perf_counter()
+        if len(self.estimates) > 1:
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(
+                    self.isam.getFactorsUnsafe(), self.isam.calculateEstimate()
+                ).optimize()
+                self.estimates = self._poses(result)
+            except RuntimeError:  # an indeterminate system: iSAM2's estimate stands
+                pass
+        return time.perf_counter() - started
+
+    def _poses(self, values: Any) -> list[Pose]:
+        return [(p.x(), p.y(), p.theta())
+                for p in (values.atPose2(j) for j in range(len(self.estimates)))]  # fmt: skip
 
     def trajectory(self) -> Array:
         """(time_s, x, y, yaw) of every scan, on the optimised keyframes."""
