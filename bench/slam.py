@@ -132,7 +132,8 @@ def map_scans(
         final_s = slam.finish()
         extra = {"final_optimisation_s": round(final_s, 2), "loops_accepted": slam.stats.loops_accepted,
                  "loops_rejected": slam.stats.loops_rejected,
-                 "keyframes": slam.stats.keyframes}  # fmt: skip
+                 "keyframes": slam.stats.keyframes,
+                 "recovered": slam.front.stats.recovered}  # fmt: skip
         return Mapped(slam.trajectory(), slam.stats.seconds.array()[:, 0], extra, slam.build_map)
     plain = Mapper(sensor_offset=sensor_offset, start=start)
     rows = [(s.scan.time_s, *plain.add(s.scan, s.odometry if odometry else None)) for s in scans]

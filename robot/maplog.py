@@ -108,6 +108,7 @@ def map_log(
             "odometry_jumps_dropped": checks.odometry_jumps,
         },
         "odometry_overruled_by_scan": front.stats.overruled,
+        "scans_found_again": front.stats.recovered,
         "wheel_scale": front.wheels.scale,
         **graph,
         "wall_time_s": wall,

@@ -182,5 +182,6 @@ def test_the_pose_graph_maps_the_same_head_and_reports_its_closures(tmp_path: Pa
     for key in ("loop_closures_accepted", "loop_closures_rejected", "map_rebuilds"):
         assert isinstance(summary[key], int)
     assert summary["final_optimisation_s"] >= 0.0
+    assert isinstance(summary["scans_found_again"], int)
     rows = np.loadtxt(tmp_path / "out" / "trajectory.csv", delimiter=",", skiprows=1)
     assert len(rows) == SCANS and np.all(np.isfinite(rows))

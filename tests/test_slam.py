@@ -73,3 +73,35 @@ def test_a_fit_on_the_search_windows_edge_is_no_loop() -> None:
     assert slam._search(grid, pts, (x - 1.45, y + 0.2, th), own) is None
     found = slam._search(grid, pts, (x - 1.0, y + 0.2, th), own)
     assert found is not None and math.hypot(found[0] - x, found[1] - y) < 0.02, found
+
+
+@pytest.mark.parametrize("recover", [True, False])
+def test_a_scan_that_fits_nowhere_near_its_guess_is_searched_for(recover: bool) -> None:
+    """Wheels that report 0.85 m and 8 degrees the robot never drove (and may not be
+    overruled): the match from their guess fits poorly, the loop search's window on the
+    front end's map finds the scan where it fits, and the robot is not lost. Without the
+    search the pose keeps the wheels' error and later scans follow it."""
+    from robot.sim.scanner import SimScanner
+    from robot.sim.scenarios import scenario
+    from services.mapping.slam import SlamSettings
+    from services.mapping.wheels import WheelSettings
+
+    world = scenario("hall").world
+    path = [(3.0 + 0.03 * i, 3.0 + 0.01 * i, 0.2) for i in range(40)]
+    settings = SlamSettings() if recover else SlamSettings(recover_below=0.0)
+    slam = SlamMapper(settings=settings, start=path[0], wheels=WheelSettings(overrule=False))
+    for i, pose in enumerate(path):
+        ranges = SimScanner(world, pose, 0.3, seed=i).scan_mm(0.0) / 1000.0
+        odometry = relative(path[i - 1], pose) if i else (0.0, 0.0, 0.0)
+        if i == 30:
+            odometry = compose(odometry, (0.3, 0.8, math.radians(8.0)))
+        slam.add(Scan(ranges, urg_angles(), 0.1 * i), odometry)
+    x, y, yaw = slam.pose
+    off_m = math.hypot(x - path[-1][0], y - path[-1][1])
+    off_deg = abs(math.degrees(math.remainder(yaw - path[-1][2], math.tau)))
+    if recover:
+        assert slam.front.stats.recovered >= 1
+        assert off_m < 0.03 and off_deg < 0.5, (off_m, off_deg)
+    else:
+        assert slam.front.stats.recovered == 0
+        assert off_m > 0.2 or off_deg > 5.0, (off_m, off_deg)

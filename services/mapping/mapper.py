@@ -11,7 +11,11 @@ odometry increment (its scale learnt, ``wheels.py``), with the heading search bo
 wheels' turn and the scan able to overrule wheels that are wrong outright; without it, the
 last pose moved by the last scan's matched motion (constant velocity). The first scan is put
 into the map at the starting pose. A robot standing still is mapped by the rules of
-:class:`StillSettings`, so that its pose cannot creep.
+:class:`StillSettings`, so that its pose cannot creep. A scan that fits poorly where it
+was matched can be searched for round it (``Mapper.recover``, set by the pose graph).
+
+Why one module: the first guess, the overrule, the standing hold, the keyframes and the
+search for a lost scan all act on one match, between its guess and the map's update.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,11 +31,12 @@ import numpy as np
 
 from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
-from services.mapping.matcher import MatchSettings, ScanMatcher
+from services.mapping.matcher import Match, MatchSettings, ScanMatcher
 from services.mapping.wheels import WheelCalibration, WheelSettings
 
 Array = np.ndarray[Any, Any]
 Pose = tuple[float, float, float]
+Recover = Callable[[OccupancyGrid, Array, Pose, float, float], Match | None]
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,8 @@ class MapperStats:
     scans: int = 0
     #: Scans whose odometry the scan overruled (matched better from the last motion).
     overruled: int = 0
+    #: Scans that fitted poorly where the tracked pose put them and were found elsewhere.
+    recovered: int = 0
     #: Seconds per scan for the whole update (match + ray update + Eq. 1), thinned past
     #: 50,000 scans (:class:`~services.history.Thinned`: the distribution is kept).
     seconds: Thinned = field(default_factory=lambda: Thinned(1, 50_000))
@@ -185,6 +193,10 @@ class Mapper:
         #: 83 minutes at 10 scans a second: 1.6 MB, then every other row, and so on).
         self.trajectory = Thinned(4, 50_000)
         self._last_time_s = -math.inf  # the previous scan's stamp (s)
+        self._typical_score: float | None = None  # the recent matches' mean score
+        #: Given (map, points, matched pose, its score, the recent mean score), a better
+        #: fit for a scan that fits poorly, if any (the pose graph's loop search, if set).
+        self.recover: Recover | None = None
         self.stats = MapperStats()
 
     def points(self, scan: Scan) -> tuple[Array, Array]:
@@ -327,6 +339,19 @@ class Mapper:
                     if alt.score > result.score:
                         result = alt
                         self.stats.overruled += 1
+            typical = self._typical_score
+            # Not for a scan kept out of the map (smeared in a turn), nor for a heading
+            # given outright (a compass): neither is searched for.
+            if self.recover is not None and typical is not None and insert and heading is None:
+                found = None if still else self.recover(self.grid, pts, result.pose,
+                                                        result.score, typical)  # fmt: skip
+                if found is not None:
+                    result = found
+                    self.stats.recovered += 1
+            b = 0.05  # the recent scores' mean, over about 20 scans
+            self._typical_score = (
+                result.score if typical is None else (1.0 - b) * typical + b * result.score
+            )
             moved = relative(self.pose, result.pose)
             if odometry is not None and not still:
                 self.wheels.learn(odometry, moved)

@@ -33,7 +33,7 @@ from services.history import Thinned
 from services.mapping.grid import GridSettings, OccupancyGrid
 from services.mapping.loops import FrozenField, LoopSearch, Submap, nearest_submaps, share_inside
 from services.mapping.mapper import Mapper, Pose, Scan, base_points, compose, insert_scan, relative
-from services.mapping.matcher import MatchField, MatchSettings, ScanMatcher
+from services.mapping.matcher import Match, MatchField, MatchSettings, ScanMatcher
 from services.mapping.rebuild import KeyframeScans, MapRebuild
 from services.mapping.wheels import WheelSettings
 
@@ -73,6 +73,10 @@ class SlamSettings:
     #: Loop edge sigmas (m, deg) and the Cauchy kernel's scale (whitened units).
     loop_sigma: tuple[float, float] = (0.05, 1.0)
     loop_kernel: float = 1.0
+    #: A front-end match scoring under this share of the recent mean is searched for in the
+    #: loop search's window on the front end's map, and moved where it fits this much better.
+    recover_below: float = 0.5
+    recover_gain: float = 1.2
     #: The front end's map is rebuilt when a closure moves the robot more than this.
     rebuild_m: float = 0.05
     rebuild_deg: float = 0.5
@@ -143,6 +147,7 @@ class SlamMapper:
         )
         self.sensor_offset = sensor_offset
         self.stats = SlamStats()
+        self.front.recover = self._recover
         self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
         #: Keyframe poses: optimised (the graph's frame), and as the front end had them.
         self.estimates: list[Pose] = []
@@ -376,6 +381,19 @@ class SlamMapper:
         scans = self.keyframe_scans
         rebuild.extend((*scans[j], self.front_poses[j]) for j in range(since, len(scans)))
         self.front.relocate(self.front.pose, rebuild.finish())
+
+    def _recover(
+        self, grid: MatchField, pts: Array, pose: Pose, score: float, typical: float
+    ) -> Match | None:
+        """Where a scan that fits poorly at ``pose`` fits ``recover_gain`` times better in the
+        loop search's window on the front end's map, and as well as scans fit of late
+        (``recover_below`` of their mean ``typical``), if anywhere."""
+        st = self.settings
+        if score >= st.recover_below * typical:
+            return None
+        needed = max(st.recover_gain * score, st.recover_below * typical)
+        found = self.loop_search.find(grid, pts, pose, needed)
+        return None if found is None else self.refiner.match(grid, pts, found)
 
     def _search(
         self, grid: MatchField, pts: Array, guess: Pose, own_score: float = 0.0
