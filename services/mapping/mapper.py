@@ -340,11 +340,13 @@ class Mapper:
                         result = alt
                         self.stats.overruled += 1
             typical = self._typical_score
-            # Not for a scan kept out of the map (smeared in a turn), nor for a heading
-            # given outright (a compass): neither is searched for.
-            if self.recover is not None and typical is not None and insert and heading is None:
-                found = None if still else self.recover(self.grid, pts, result.pose,
-                                                        result.score, typical)  # fmt: skip
+            # Only with odometry, whose guess the fit left (without, a poor fit is the
+            # constant-velocity guess's, and Intel's searched fits folded it 6.7 m where it
+            # folds 3 m), and not for a scan kept out of the map (smeared in a turn) nor
+            # for a heading given outright (a compass).
+            lost = odometry is not None and not still and insert and heading is None
+            if self.recover is not None and typical is not None and lost:
+                found = self.recover(self.grid, pts, result.pose, result.score, typical)
                 if found is not None:
                     result = found
                     self.stats.recovered += 1
