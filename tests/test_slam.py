@@ -5,6 +5,7 @@ Figures on the real logs: bench/slam.py (docs/mapping.md).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -105,3 +106,13 @@ def test_a_scan_that_fits_nowhere_near_its_guess_is_searched_for(recover: bool) 
     else:
         assert slam.front.stats.recovered == 0
         assert off_m > 0.2 or off_deg > 5.0, (off_m, off_deg)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("recover_below", math.nan), ("recover_below", 1.5), ("recover_gain", 0.5)]
+)
+def test_search_settings_out_of_range_are_refused_by_name(field: str, value: float) -> None:
+    from services.mapping.slam import SlamSettings
+
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(SlamSettings(), **{field: value})  # type: ignore[arg-type]

@@ -95,6 +95,12 @@ class SlamSettings:
         for name, low in {**least, "rebuild_per_scan": 1}.items():
             if getattr(self, name) < low:
                 raise ValueError(f"{name}: expected at least {low}, got {getattr(self, name)}")
+        if not 0.0 <= self.recover_below <= 1.0:  # NaN fails too
+            raise ValueError(f"recover_below: expected 0..1, got {self.recover_below}")
+        if not 1.0 <= self.recover_gain < math.inf:
+            raise ValueError(
+                f"recover_gain: expected a finite number >= 1, got {self.recover_gain}"
+            )
 
 
 @dataclass
