@@ -130,7 +130,8 @@ def map_scans(
         for s in scans:
             slam.add(s.scan, s.odometry if odometry else None)
         final_s = slam.finish()
-        extra = {"final_optimisation_s": round(final_s, 2), "loops_accepted": slam.stats.loops_accepted,
+        extra = {"final_optimisation_s": round(final_s, 2),
+                 "loops_accepted": slam.stats.loops_accepted,
                  "loops_rejected": slam.stats.loops_rejected,
                  "keyframes": slam.stats.keyframes,
                  "recovered": slam.front.stats.recovered}  # fmt: skip

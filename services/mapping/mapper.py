@@ -344,8 +344,8 @@ class Mapper:
             # constant-velocity guess's, and Intel's searched fits folded it 6.7 m where it
             # folds 3 m), and not for a scan kept out of the map (smeared in a turn) nor
             # for a heading given outright (a compass).
-            lost = odometry is not None and not still and insert and heading is None
-            if self.recover is not None and typical is not None and lost:
+            may_search = odometry is not None and not still and insert and heading is None
+            if self.recover is not None and typical is not None and may_search:
                 found = self.recover(self.grid, pts, result.pose, result.score, typical)
                 if found is not None:
                     result = found
